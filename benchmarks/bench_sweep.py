@@ -114,12 +114,7 @@ def _per_point_rate(config, n_points: int) -> float:
 
 
 def _evaluator(config, times):
-  from experiments import objective, simulate
-  c = config.control
-  return sweep.Evaluator(env=simulate.make_env(config), times=tuple(float(x) for x in times),
-                         mode=c.horizon, feedforward=c.feedforward,
-                         weights=objective.weights_from_config(config),
-                         cov_floor=tuple(c.cov_floor))
+  return sweep.Evaluator.from_config(config, times)
 
 
 def bench_tune(args) -> list[tuple]:

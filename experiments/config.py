@@ -86,6 +86,12 @@ class ControlConfig:
                                      "[position m^2, velocity (m/s)^2, force N^2], the "
                                      "sensors' resolution (1 cm, 3 cm/s, 0.5 N); 0 disables",
                                      lo=0.0, min_len=3)
+  coupling: str = opt("passive", "force-motion coupling of the gains: passive (the (x, xd)-f "
+                      "cross-covariance dropped before Q, sym(K^F) <= force_gain_bound) | "
+                      "full (the paper's Eq. 18 unchanged)", choices=("passive", "full"))
+  force_gain_bound: float = opt(1.0, "passive coupling: bound on the largest eigenvalue of "
+                                "sym(K^F) (1: the robot may cancel the partner's push, never "
+                                "push back harder)", lo=0.0, lo_open=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,7 +110,7 @@ class RolloutConfig:
   human: str = opt("bell", "partner model: bell (minimum-jerk carrier) | optimal (Eq. 19)",
                    choices=("bell", "optimal"))
   force_noise: float = opt(0.0, "std of the noise on the sensed force, N", lo=0.0)
-  inertia_shaping: bool = opt(False, "add J^T (Lambda - I) f so that xdd = u + f (Eq. 16)")
+  inertia_shaping: bool = opt(True, "add J^T (Lambda [f; 0] - [f; m_f]) so that xdd = u + f (Eq. 16)")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -84,13 +84,15 @@ def new_frames(key: jax.Array, origins: np.ndarray, rotations: np.ndarray, n: in
   return o, r
 
 
-def _controllers(model, origins, rotations, times, r, dt, cov_floor, *, mode, feedforward):
+def _controllers(model, origins, rotations, times, r, dt, cov_floor, *, mode, feedforward,
+                 coupling, force_gain_bound):
   def one(o, rot):
     a, b = task_frames(o, rot)
     gmm = tg.product(model, a, b)
     mean, cov = tg.gmr_trajectory(gmm, times)
     gains = tg.impedance_gains(mean, cov, r, dt=dt, mode=mode, feedforward=feedforward,
-                               cov_floor=cov_floor)
+                               cov_floor=cov_floor, coupling=coupling,
+                               force_gain_bound=force_gain_bound)
     return gmm, cov, gains
   return jax.vmap(one)(origins, rotations)
 
@@ -113,43 +115,52 @@ def controllers(config: Config, model: tg.TPGMM, times: np.ndarray, origins: np.
   times = jnp.asarray(times, dtype)
   r = cost_matrix(c.r, c.ratio, c.shape, dtype)
   fn = experiments.jit(_controllers, fast_compile=config.experiment.fast_compile,
-                       static_argnames=("mode", "feedforward"))
+                       static_argnames=("mode", "feedforward", "coupling", "force_gain_bound"))
   gmm, cov, gains = fn(model, jnp.asarray(origins, dtype), jnp.asarray(rotations, dtype),
                        times, r, jnp.asarray(ro.control_dt, dtype),
                        jnp.asarray(c.cov_floor, dtype), mode=c.horizon,
-                       feedforward=c.feedforward)
+                       feedforward=c.feedforward, coupling=c.coupling,
+                       force_gain_bound=float(c.force_gain_bound))
   return gmm, cov, gains
 
 
-def gain_limits(gains, physics_dt: float, object_mass: float) -> dict:
-  """Explicit-step checks of the learned gains, reported in the metrics (never silently).
+def gain_limits(gains, physics_dt: float) -> dict:
+  """Sizes of the learned gains, reported in the metrics (never silently).
 
   The impedance law runs once per physics step on the latest state, so a damping K^V
   with `physics_dt * max |eig(K^V)| > 1` overshoots within one step (the explicit-Euler
-  limit of `xd' = -K^V xd` is 2; 1 is the non-oscillating one). The force gain closes a
-  one-step-delayed loop through the object's inertia (the sensed f contains `-m a`, and u
-  moves a), of gain about `|K^F| m` (without inertia shaping): it needs `|K^F| m < 1`.
+  limit of `xd' = -K^V xd` is 2; 1 is the non-oscillating one). The loop's stability with
+  the partner is `stability_report`'s.
 
   Args:
     gains: ImpedanceGains with leading (B, T) axes.
     physics_dt: s.
-    object_mass: kg, the carried object's mass m.
 
   Returns:
     dict: `max_damping_dt` (max over B, T of physics_dt |eig K^V|), `steps_damping_dt_over_1`
-    (count of (b, t) above 1), `max_stiffness` (1/s^2, max |eig K^P|) and `max_force_gain`
-    (1/kg, max spectral norm of K^F), `max_force_loop` (max |K^F| m) and
-    `steps_force_loop_over_1` (count of (b, t) with |K^F| m > 1).
+    (count of (b, t) above 1), `max_stiffness` (1/s^2, max |eig K^P|), `max_force_gain`
+    (max spectral norm of K^F) and `max_force_gain_sym` (max eigenvalue of sym(K^F); <= 1
+    means the force feedback never pushes back harder than it is pushed).
   """
   eig = lambda k: np.abs(np.linalg.eigvals(np.asarray(k, np.float64))).max(-1)  # noqa: E731
   kv_dt = physics_dt * eig(gains.damping)
-  kf = np.linalg.norm(np.asarray(gains.force_gain, np.float64), ord=2, axis=(-2, -1))
+  kf = np.asarray(gains.force_gain, np.float64)
+  kf_sym = np.linalg.eigvalsh(0.5 * (kf + np.swapaxes(kf, -1, -2)))[..., -1]
   return {"max_damping_dt": float(kv_dt.max()),
           "steps_damping_dt_over_1": int(np.sum(kv_dt > 1.0)),
           "max_stiffness": float(eig(gains.stiffness).max()),
-          "max_force_gain": float(kf.max()),
-          "max_force_loop": float(object_mass * kf.max()),
-          "steps_force_loop_over_1": int(np.sum(object_mass * kf > 1.0))}
+          "max_force_gain": float(np.linalg.norm(kf, ord=2, axis=(-2, -1)).max()),
+          "max_force_gain_sym": float(kf_sym.max())}
+
+
+def stability_report(gains, physics_dt: float, human) -> dict:
+  """`sims.stability.report` of gains (B, T leading) with the partner's impedance of `human`
+  (model (a): its stiffness and damping, the largest over the batch)."""
+  from sims import stability
+  k_h = float(np.max(np.asarray(human.stiffness)))
+  d_h = float(np.max(np.asarray(human.damping)))
+  return stability.report(gains.stiffness, gains.damping, gains.force_gain, physics_dt,
+                          k_h, d_h)
 
 
 def _summary(values: np.ndarray) -> dict:
@@ -200,14 +211,16 @@ def run(config: Config, out_dir, recorder, progress) -> dict:
              "log_likelihood": float(info.log_likelihood[int(info.n_iter) - 1]),
              "bic": float(bic)},
       "riccati_failed": int(np.sum(~np.asarray(gains.converged))),
-      "gain_limits": gain_limits(gains, config.rollout.physics_dt,
-                                 simulate.make_env(config).sm.object_mass),
+      "gain_limits": gain_limits(gains, config.rollout.physics_dt),
+      "stability": stability_report(gains, config.rollout.physics_dt, sim.humans),
       "n_rollouts": int(config.rollout.n_rollouts),
       "rollouts_not_finite": int(np.sum(~sim.metrics["finite"])),
+      "rollouts_ik_failed": int(np.sum(~sim.metrics["ik_ok"])),
   }
+  valid = sim.metrics["finite"] & sim.metrics["ik_ok"]
   for name, values in sim.metrics.items():
-    if name != "finite":
-      metrics[name] = _summary(values)
+    if name not in ("finite", "ik_ok"):
+      metrics[name] = _summary(np.asarray(values)[valid])
   nominal_gains = jax.tree.map(lambda a: np.asarray(a[0]), gains)
   checks = paper_checks.stiffness_checks(times, nominal_gains.stiffness)
   checks.update(paper_checks.perturbation_checks(sim.deviations))

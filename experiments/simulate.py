@@ -37,6 +37,7 @@ class SimResult:
     push_forces: pushed axis -> (T, 3) the partner's force in the pushed run, N.
     push_positions: pushed axis -> (T, 3) the pushed run's path.
     joints: (S, T, nv) joint angles of the logged sample of new-frame rollouts.
+    humans: the partners of the B new-frame rollouts (`sims.HumanParams`, B leading).
   """
 
   times: np.ndarray
@@ -48,6 +49,7 @@ class SimResult:
   push_forces: dict
   push_positions: dict
   joints: np.ndarray
+  humans: object = None
 
 
 def make_env(config: Config) -> sims.Env:
@@ -126,7 +128,8 @@ def run(config: Config, demos, origins, rotations, times, gains, key, progress) 
   return SimResult(times=np.asarray(traj.time[0]), positions=traj.x[:n_new], metrics=metrics,
                    per_step={"tracking_error": track[:n_new]}, nominal=nominal,
                    deviations=dev, push_forces=force, push_positions=pos,
-                   joints=traj.q[:n_sample])
+                   joints=traj.q[:n_sample],
+                   humans=jax.tree.map(lambda a: np.asarray(a)[:n_new], human))
 
 
 @functools.lru_cache(maxsize=2)

@@ -127,6 +127,18 @@ class Evaluator:
   feedforward: bool
   weights: objective.Weights
   cov_floor: tuple | None = None
+  coupling: str = "passive"
+  force_gain_bound: float = 1.0
+
+  @classmethod
+  def from_config(cls, config: Config, times, env: sims.Env | None = None) -> "Evaluator":
+    """The Evaluator of a config (env: default `simulate.make_env(config)`)."""
+    c = config.control
+    return cls(env=simulate.make_env(config) if env is None else env,
+               times=tuple(float(x) for x in times), mode=c.horizon,
+               feedforward=c.feedforward, weights=objective.weights_from_config(config),
+               cov_floor=tuple(c.cov_floor), coupling=c.coupling,
+               force_gain_bound=float(c.force_gain_bound))
 
   def gains(self, model, origins, rotations, cost):
     """Frames (P, 3), (P, 3, 3) and R (6, 6) -> ImpedanceGains (T leading)."""
@@ -135,7 +147,8 @@ class Evaluator:
     mean, cov = tg.gmr_trajectory(tg.product(model, a, b), jnp.asarray(self.times, dtype))
     dt = jnp.asarray(self.env.control_dt, dtype)
     return tg.impedance_gains(mean, cov, cost, dt=dt, mode=self.mode,
-                              feedforward=self.feedforward, cov_floor=self.cov_floor)
+                              feedforward=self.feedforward, cov_floor=self.cov_floor,
+                              coupling=self.coupling, force_gain_bound=self.force_gain_bound)
 
   def initial_pose(self, model, origins, rotations):
     """(nv,) joints at the GMR reference's start (the rollout's IK), independent of R."""
@@ -209,10 +222,8 @@ def make_program(ev: Evaluator, *, n_devices: int, chunk_size: int | None, k_max
 def cached_program(config: Config, times: tuple, n_devices: int):
   """`make_program` for a config (hashable: frozen dataclasses), memoized so that repeated
   runs of one config in a process reuse the compiled program (tests share it)."""
-  c, sw, md = config.control, config.sweep, config.model
-  ev = Evaluator(env=simulate.make_env(config), times=times, mode=c.horizon,
-                 feedforward=c.feedforward, weights=objective.weights_from_config(config),
-                 cov_floor=tuple(c.cov_floor))
+  sw, md = config.sweep, config.model
+  ev = Evaluator.from_config(config, times)
   return make_program(ev, n_devices=n_devices, k_max=int(max(sw.n_components)),
                       max_iter=md.max_iter, fast_compile=config.experiment.fast_compile,
                       chunk_size=getattr(sw, "chunk_size", DEFAULT_CHUNK) or None)

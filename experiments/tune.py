@@ -145,11 +145,9 @@ def make_tuner(ev: sweep.Evaluator, *, parameterization: str, optimizer: str,
 @functools.lru_cache(maxsize=4)
 def cached_tuner(config: Config, times: tuple, n_devices: int) -> tuple[sweep.Evaluator, Tuner]:
   """The Evaluator and Tuner of a config, memoized (repeated runs reuse the compiled step)."""
-  c, tu = config.control, config.tune
+  tu = config.tune
   env = dataclasses.replace(simulate.make_env(config), checkpoint=tu.checkpoint)
-  ev = sweep.Evaluator(env=env, times=times, mode=c.horizon, feedforward=c.feedforward,
-                       weights=objective.weights_from_config(config),
-                       cov_floor=tuple(c.cov_floor))
+  ev = sweep.Evaluator.from_config(config, times, env)
   tuner = make_tuner(ev, parameterization=tu.parameterization, optimizer=tu.optimizer,
                      learning_rate=tu.learning_rate, n_devices=n_devices,
                      chunk_size=getattr(tu, "chunk_size", None) or None,

@@ -9,10 +9,16 @@ the remaining null space (the WAM's redundant joint) is damped through the dynam
 consistent projector `N^T = I - J^T Lambda J H^{-1}`. Torques are clipped to the limits; the
 clip is reported.
 
-Inertia shaping (option `shape_inertia`): with Eq. (2) alone an external force f at the
-end-effector accelerates it by `Lambda^{-1} f`; adding `J^T (Lambda - I) f` makes it
-`xdd = u + f`, the unit-mass model of Eq. (16) (NOTATION.md, Section III), where f is the
-sensed (tared) wrist force.
+Inertia shaping (option `shape_inertia`, on by default): with Eq. (2) alone an external
+force f at the end-effector accelerates it by `Lambda^{-1} f`, not by f as Eq. (16) assumes.
+Adding `J^T (Lambda [f; 0] - [f; m_f])` makes it `xdd = u + f` (and leaves the held
+orientation unaffected by the partner's moment m_f), the unit-mass model of Eq. (16)
+(NOTATION.md, Section III). f and m_f are the payload-compensated wrist force and moment
+(`sims.sensing`): the partner's wrench, not the raw reading with the object's own inertia in
+it. Without shaping the plant is `xdd = u + Lambda^{-1} f` (the option stays, to measure).
+
+Gravity compensation: `tau_g` is given by the caller (the shared load's, `sims.payload`), or
+computed from the model.
 """
 
 import dataclasses
@@ -35,7 +41,7 @@ class OSCConfig:
     orient_stiffness: 1/s^2, rotational stiffness of the orientation hold (acceleration per rad).
     orient_damping: 1/s, rotational damping of the orientation hold.
     null_damping: N m s/rad, joint damping projected into the null space (redundant arms).
-    shape_inertia: add `J^T (Lambda - I) f` so that `xdd = u + f` (Eq. (16)).
+    shape_inertia: add `J^T (Lambda [f; 0] - [f; m_f])` so that `xdd = u + f` (Eq. (16)).
     compensate: "gravity" (Eq. (2)'s tau_g) or "bias" (gravity plus Coriolis/centrifugal).
   """
 
@@ -43,7 +49,7 @@ class OSCConfig:
   orient_stiffness: float = 400.0
   orient_damping: float = 40.0
   null_damping: float = 1.0
-  shape_inertia: bool = False
+  shape_inertia: bool = True
   compensate: str = "gravity"
 
   def __post_init__(self):
@@ -112,44 +118,53 @@ class Torque(NamedTuple):
 
 
 def osc_torque(sm: SimModel, cfg: OSCConfig, d: mjx.Data, ee: EEState, u: jax.Array,
-               f: jax.Array, rot_des: jax.Array) -> Torque:
-  """Eq. (2) with the orientation hold, null-space damping and the optional inertia shaping.
+               f: jax.Array, rot_des: jax.Array, *, torque: jax.Array | None = None,
+               gravity: jax.Array | None = None) -> Torque:
+  """Eq. (2) with the orientation hold, null-space damping and the inertia shaping.
 
   Args:
     sm, cfg: the model and controller settings.
     d: mjx.Data after `fwd_position` and `fwd_velocity`.
     ee: `ee_state(sm, d)`.
     u: (3,) desired end-effector acceleration (m/s^2).
-    f: (3,) sensed wrist force (N), used only when `cfg.shape_inertia`.
+    f: (3,) payload-compensated wrist force (N), used only when `cfg.shape_inertia`.
     rot_des: (3, 3) orientation to hold (ignored when the arm lacks the DOF).
+    torque: (3,) compensated wrist moment about `ee` (N m), for the shaping of arms that hold
+      their orientation; default 0.
+    gravity: (nv,) Eq. (2)'s tau_g; default `gravity_torque(sm, d)`.
 
   Returns:
     Torque: the clipped torques and whether any joint hit its limit.
   """
   h = mjx.full_m(sm.mx, d)
+  zeros = jnp.zeros(3, f.dtype)
   if sm.hold_orientation:
     a_rot = (cfg.orient_stiffness * orientation_error(ee.rot, rot_des)
              - cfg.orient_damping * ee.omega)
     jac = jnp.concatenate([ee.jacp, ee.jacr], axis=0)
     acc = jnp.concatenate([u, a_rot])
-    f_task = jnp.concatenate([f, jnp.zeros(3, f.dtype)])
+    f_unit = jnp.concatenate([f, zeros])  # the force Eq. (16) lets through, at unit mass
+    f_meas = jnp.concatenate([f, zeros if torque is None else torque])  # the measured wrench
   else:
-    jac, acc, f_task = ee.jacp, u, f
+    jac, acc, f_unit, f_meas = ee.jacp, u, f, f
   m = jac.shape[0]
   null = sm.nv > m
   v_null = -cfg.null_damping * d.qvel
   rhs = jnp.concatenate([jac.T, v_null[:, None]], axis=1) if null else jac.T
   hinv = jnp.linalg.solve(h, rhs)
   a_mat = jac @ hinv[:, :m] + cfg.singular_damping * jnp.eye(m, dtype=h.dtype)
-  cmd = acc + (f_task if cfg.shape_inertia else 0.0)
-  force = jnp.linalg.solve(a_mat, cmd)  # Lambda (u + f)
+  cmd = acc + (f_unit if cfg.shape_inertia else 0.0)
+  force = jnp.linalg.solve(a_mat, cmd)  # Lambda (acc + [f; 0])
   if cfg.shape_inertia:
-    force = force - f_task  # J^T (Lambda - I) f
+    force = force - f_meas  # J^T (Lambda [f; 0] - [f; m_f]) in all
   tau = jac.T @ force
   if null:
     # N^T v = v - J^T Lambda J H^{-1} v
     tau = tau + v_null - jac.T @ jnp.linalg.solve(a_mat, jac @ hinv[:, m])
-  tau = tau + (gravity_torque(sm, d) if cfg.compensate == "gravity" else d.qfrc_bias)
+  tau_g = gravity_torque(sm, d) if gravity is None else gravity
+  tau = tau + tau_g
+  if cfg.compensate == "bias":
+    tau = tau + d.qfrc_bias - gravity_torque(sm, d)  # Coriolis and centrifugal terms
   limits = jnp.asarray(sm.torque_limits, tau.dtype)
   clipped = jnp.clip(tau, -limits, limits)
   return Torque(tau=clipped, saturated=jnp.any(jnp.abs(tau) > limits))

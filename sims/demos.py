@@ -15,15 +15,18 @@ teacher's plan has five phases, times as fractions of the duration:
   4. release (~0.78): the partner lets go (the force ramps out);
   5. retreat (~0.80 -> ~0.98): away from `x^T` along a direction in the TARGET frame.
 Phase times are jittered per demonstration; the partner's own plan has its own timing lead
-or lag and height error, which is what the sensed force records. The object stays attached
-to the arm throughout (the pickup itself is not simulated): before the grasp and after the
-release the wrist force is only the object's tared inertia. So the demonstrations are
+or lag and height error, which is what the sensed force records. The object is lifted at the
+grasp and set down at the release (`sims.payload`): the arm approaches and retreats
+empty-handed, and while carrying the partner holds their share of the weight. The recorded
+force is the payload-compensated wrist force (`sims.sensing`), the same signal the learned
+controller feeds back: exactly 0 before the grasp and after the release (with
+`noise_std = 0`), the partner's guidance while carrying. So the demonstrations are
 consistent in frame S while approaching, in frame T at release and retreat, and vary in
 height along the carry, as in the paper's Fig. 3. Nothing is tuned to the paper's
 conclusions; the frames come from `sims.sample_tasks`.
 
 Recorded at `n_samples` instants: `xi = [t, x, xd, f]` (D = 10), x the `ee` position, f the
-tared wrist force (world frame, `sims.sensing`).
+payload-compensated wrist force (world frame, `sims.sensing`).
 """
 
 from typing import NamedTuple
@@ -32,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sims import control, human as human_lib, ik, physics, sensing, tasks as tasks_lib
+from sims import control, human as human_lib, ik, interaction, physics, tasks as tasks_lib
 from sims.env import Env
 from sims.model import make_data
 from tpgmm_jax.task_frames import task_frames as make_frames
@@ -95,37 +98,28 @@ def _demo(env: Env, task, tp: TeacherParams, hp: human_lib.HumanParams, key, *, 
   a_s = task.start_pos + task.start_rot @ o_app
   q0, _ = ik.solve_ik(sm, a_s, iters=env.ik_iters)
   rot_des = ik.home_orientation(sm, dtype)
-  d0 = physics.sense_state(sm, make_data(sm, q0))
+  d0 = make_data(sm, q0)
 
   def step(carry, k):
     d, f_meas, grip, ok = carry
     t = k * dt
-    d = physics.sense_state(sm, d)
-    ee = control.ee_state(sm, d)
+    st = interaction.sense(env, hp, t, d)
+    ee = st.ee
     p, v = _teacher_plan(tp, t, task, o_app, o_ret)
     f_teach = k_t * (p - ee.x) + d_t * (v - ee.xd)
-    wrench = physics.point_wrench(d, sm.link_body, ee.x, f_teach)
+    wrench = physics.point_wrench(st.d, sm.link_body, ee.x, f_teach)
     if sm.hold_orientation:
       torque = k_r * control.orientation_error(ee.rot, rot_des) - d_r * ee.omega
       wrench = wrench.at[3:].add(torque)
-    p_h = d.site_xpos[sm.handle_site]
-    v_h = ee.xd + jnp.cross(ee.omega, p_h - ee.x)
-    grip = human_lib.update_grip(hp, t, grip, p_h, ee.x)
-    f_a = human_lib.path_force(hp, t, p_h, v_h, grip[0], task.target_pos + grip[1])
-    f_h = human_lib.applied_force(hp, t, f_a, 0.0)
-    xfrc = jnp.zeros((sm.mx.nbody, 6), dtype)
-    xfrc = xfrc.at[sm.link_body].set(wrench)
-    xfrc = xfrc.at[sm.object_body].add(physics.point_wrench(d, sm.object_body, p_h, f_h))
-    tau = control.gravity_torque(sm, d) - friction * d.qvel
-    d_new, f_new = physics.advance(sm, d, tau, xfrc)
-    if env.noise_std > 0:
-      f_new = sensing.add_noise(f_new, jax.random.fold_in(key, k), env.noise_std)
-    ok_new = ok & jnp.all(jnp.isfinite(d_new.qvel)) & (jnp.max(jnp.abs(d_new.qvel))
-                                                       < env.vel_limit)
-    keep = lambda new, old: jnp.where(ok_new, new, old)
-    d_new = d_new.replace(qpos=keep(d_new.qpos, d.qpos), qvel=keep(d_new.qvel, d.qvel))
+    f_h, grip = interaction.partner(st, hp, t, grip, task.target_pos, 0.0)
+    xfrc = interaction.handle_wrench(st, f_h).at[sm.link_body].add(wrench.astype(dtype))
+    tau = interaction.gravity_torque(st) - friction * st.d.qvel
+    out = interaction.advance(env, st, tau, xfrc, jax.random.fold_in(key, k))
+    ok_new = ok & out.good
+    d_new = interaction.freeze(ok_new, out.d, d)
     sample = jnp.concatenate([t[None], ee.x, ee.xd, f_meas])
-    return physics.like((d_new, keep(f_new, f_meas), grip, ok_new), carry), (sample, p)
+    f_new = jnp.where(ok_new, out.reading.force, f_meas)
+    return physics.like((d_new, f_new, grip, ok_new), carry), (sample, p)
 
   def record(carry, i):
     carry, (samples, plans) = jax.lax.scan(step, carry, i * rec_sub + jnp.arange(rec_sub))

@@ -14,7 +14,7 @@ from sims.control import OSCConfig
 @functools.partial(
     jax.tree_util.register_dataclass, data_fields=["sm"],
     meta_fields=["osc", "n_sub", "control_dt", "noise_std", "checkpoint", "vel_limit",
-                 "ik_iters"])
+                 "ik_iters", "ik_tol"])
 @dataclasses.dataclass(frozen=True)
 class Env:
   """Static description of the simulated cooperative transport.
@@ -28,6 +28,8 @@ class Env:
     checkpoint: rematerialize each control step in reverse mode (`jax.checkpoint`).
     vel_limit: rad/s, joint speed beyond which a rollout is declared unstable (frozen, flagged).
     ik_iters: iterations of the initial-pose IK.
+    ik_tol: m + rad, the largest initial-pose IK residual of a valid rollout (larger:
+      flagged `ik_ok = False` and left out of the statistics).
   """
 
   sm: model_lib.SimModel
@@ -38,6 +40,7 @@ class Env:
   checkpoint: bool
   vel_limit: float
   ik_iters: int
+  ik_tol: float = 1e-3
 
   @property
   def physics_dt(self) -> float:
@@ -47,7 +50,7 @@ class Env:
 def make_env(model_name: str = "arm3", *, physics_dt: float | None = None,
              control_dt: float = 0.04, osc: OSCConfig | None = None, noise_std: float = 0.0,
              checkpoint: bool = True, vel_limit: float = 50.0, ik_iters: int = 60,
-             dtype=jnp.float32) -> Env:
+             ik_tol: float = 1e-3, dtype=jnp.float32) -> Env:
   """Builds an Env.
 
   Args:
@@ -57,6 +60,7 @@ def make_env(model_name: str = "arm3", *, physics_dt: float | None = None,
     osc: controller settings (default OSCConfig()).
     noise_std: N, wrist force noise.
     checkpoint: `jax.checkpoint` the per-control-step body (long horizons under grad).
+    ik_tol: m + rad, see `Env.ik_tol`.
     dtype: float dtype of the model and state (jnp.float32 or jnp.float64).
 
   Raises:
@@ -79,8 +83,10 @@ def make_env(model_name: str = "arm3", *, physics_dt: float | None = None,
         f"got {control_dt}")
   if not (noise_std >= 0 and math.isfinite(noise_std)):
     raise ValueError(f"noise_std: expected >= 0, got {noise_std}")
+  if not (math.isfinite(ik_tol) and ik_tol > 0):
+    raise ValueError(f"ik_tol: expected a positive residual, got {ik_tol}")
   if not vel_limit > 0:
     raise ValueError(f"vel_limit: expected > 0, got {vel_limit}")
   return Env(sm=sm, osc=osc or OSCConfig(), n_sub=n_sub, control_dt=n_sub * sm.physics_dt,
              noise_std=float(noise_std), checkpoint=bool(checkpoint),
-             vel_limit=float(vel_limit), ik_iters=int(ik_iters))
+             vel_limit=float(vel_limit), ik_iters=int(ik_iters), ik_tol=float(ik_tol))

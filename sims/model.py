@@ -35,7 +35,7 @@ _SITES = ("wrist_ft", "ee", "handle")
     meta_fields=[
         "name", "nv", "ee_site", "wrist_site", "handle_site", "object_body", "link_body",
         "object_mass", "torque_limits", "joint_ranges", "home_qpos", "shoulder", "reach",
-        "hold_orientation", "physics_dt"])
+        "hold_orientation", "physics_dt", "partner_share"])
 @dataclasses.dataclass(frozen=True)
 class SimModel:
   """An arm that carries an object, ready for MJX.
@@ -55,6 +55,10 @@ class SimModel:
     reach: m, an upper bound on |x_ee - shoulder| over all poses (sum of link lengths).
     hold_orientation: whether the arm has the DOF (nv >= 6) to hold the orientation.
     physics_dt: s, the MJCF timestep.
+    partner_share: the fraction of the object's weight the partner carries at `handle` so
+      that its weight puts no moment on the robot's grip (`ee`): the projection of the
+      object's centre of mass on the line from `ee` to `handle`, as a fraction of that line
+      (0.47 for the WAM's plank, 0.5 for arm3's). See `sims.payload`.
   """
 
   mx: mjx.Model
@@ -73,6 +77,7 @@ class SimModel:
   reach: float
   hold_orientation: bool
   physics_dt: float
+  partner_share: float
 
 
 def load_mj_model(name: str) -> mujoco.MjModel:
@@ -131,6 +136,20 @@ def _reach(m: mujoco.MjModel, ee_site: int) -> tuple[np.ndarray, float]:
   return anchors[0], float(np.sum(lengths))
 
 
+def _partner_share(m: mujoco.MjModel, obj: int, ee: int, handle: int) -> float:
+  """Fraction of the object's weight that, held at `handle`, balances its moment about `ee`."""
+  if m.site_bodyid[ee] != obj or m.site_bodyid[handle] != obj:
+    raise ValueError("model: expected the sites 'ee' and 'handle' on the body 'object'")
+  lever = m.site_pos[handle] - m.site_pos[ee]
+  if not np.linalg.norm(lever) > 1e-6:
+    raise ValueError("model: expected the site 'handle' away from the site 'ee'")
+  share = float(np.dot(m.body_ipos[obj] - m.site_pos[ee], lever) / np.dot(lever, lever))
+  if not 0.0 <= share < 1.0:
+    raise ValueError(f"model: expected the object's centre of mass between 'ee' and 'handle', "
+                     f"got a partner share of {share:.3f}")
+  return share
+
+
 def build_model(name: str, dtype=jnp.float32) -> SimModel:
   """Loads, validates and converts model `name` ("arm3" | "wam") to MJX with `dtype` floats.
 
@@ -156,7 +175,8 @@ def build_model(name: str, dtype=jnp.float32) -> SimModel:
       object_mass=float(m.body_mass[obj]), torque_limits=tuple(map(float, limits)),
       joint_ranges=tuple(map(tuple, ranges.tolist())), home_qpos=tuple(map(float, home)),
       shoulder=tuple(map(float, shoulder)), reach=reach, hold_orientation=m.nv >= 6,
-      physics_dt=float(m.opt.timestep))
+      physics_dt=float(m.opt.timestep),
+      partner_share=_partner_share(m, int(obj), site("ee"), site("handle")))
 
 
 def make_data(sm: SimModel, qpos: jax.Array, qvel: jax.Array | None = None) -> mjx.Data:

@@ -32,20 +32,24 @@ def point_wrench(d: mjx.Data, body: int, point: jax.Array, force: jax.Array) -> 
   return jnp.concatenate([force, jnp.cross(point - d.xipos[body], force)])
 
 
-def advance(sm: SimModel, d: mjx.Data, tau: jax.Array, xfrc: jax.Array
-            ) -> tuple[mjx.Data, jax.Array]:
+def advance(sm: SimModel, d: mjx.Data, tau: jax.Array, xfrc: jax.Array,
+            support: jax.Array | None = None) -> tuple[mjx.Data, sensing.WristReading]:
   """Actuation, acceleration, wrist sensing and the Euler step.
 
   Args:
-    sm: the model. d: after `sense_state`. tau: (nv,) joint torques (ctrl, gear 1).
+    sm: the (loaded, `sims.payload.loaded`) model. d: after `sense_state`.
+    tau: (nv,) joint torques (ctrl, gear 1).
     xfrc: (nbody, 6) applied wrenches (world frame, at each body's centre of mass).
+    support: (3,) the partner's share of the weight (the sensor's tare); default 0.
 
   Returns:
     The next data (kinematic fields still those of the step's start, as `mjx.step`) and the
-    tared wrist force (3,) measured during this step.
+    wrist reading (raw and payload-compensated) of this step.
   """
   d = d.replace(ctrl=tau, xfrc_applied=xfrc)
   d = mjx.fwd_acceleration(sm.mx, mjx.fwd_actuation(sm.mx, d))
   d = d.replace(qacc=d.qacc_smooth)
-  f = sensing.wrist_force(sm, d)
-  return mjx.euler(sm.mx, d), f
+  if support is None:
+    support = jnp.zeros(3, d.qpos.dtype)
+  reading = sensing.wrist_reading(sm, d, support)
+  return mjx.euler(sm.mx, d), reading

@@ -20,7 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sims import control, human as human_lib, ik, physics, sensing, tasks as tasks_lib
+from sims import (control, human as human_lib, ik, interaction, physics, sensing,
+                  tasks as tasks_lib)
 from sims.env import Env
 from sims.model import make_data
 from tpgmm_jax import ImpedanceGains, _validate
@@ -34,15 +35,18 @@ class Trajectory(NamedTuple):
   """Recorded at the start of each control step (T of them).
 
   Attributes:
-    time: (T,) s. x, xd: (T, 3) ee position, velocity. f: (T, 3) sensed wrist force (tared).
-    q: (T, nv) joint angles. tau: (T, nv) applied (clipped) torques. u: (T, 3) commanded
-    acceleration (Eq. (5)). f_human: (T, 3) the partner's force at the handle.
+    time: (T,) s. x, xd: (T, 3) ee position, velocity. f: (T, 3) the payload-compensated
+    wrist force the controller feeds back (`sims.sensing`). f_raw: (T, 3) the raw wrist
+    force (object on arm, untared). q: (T, nv) joint angles. tau: (T, nv) applied (clipped)
+    torques. u: (T, 3) commanded acceleration (Eq. (5)). f_human: (T, 3) the partner's
+    active force at the handle (beyond holding their share of the weight).
   """
 
   time: jax.Array
   x: jax.Array
   xd: jax.Array
   f: jax.Array
+  f_raw: jax.Array
   q: jax.Array
   tau: jax.Array
   u: jax.Array
@@ -54,22 +58,29 @@ class Metrics(NamedTuple):
 
   Attributes:
     placement_error: () m, |x - x^T| at the control step nearest the partner's release.
+    reference_miss: () m, |xbar - x^T| there: how far the learned reference itself misses.
+    release_tracking: () m, |x - xbar| there: the controller's part of the placement error.
     tracking_error: () m, RMS over the T steps of |x_t - xbar_t|.
     robot_effort: () integral of |u|^2 dt (m^2/s^3).
-    human_effort: () integral of |f_h|^2 dt (N^2 s).
-    peak_force: () N, max |f| of the sensed force.
+    human_effort: () integral of |f_h|^2 dt (N^2 s), the partner's active force.
+    peak_force: () N, max |f| of the compensated wrist force.
     saturation: () fraction of physics steps with a joint at its torque limit.
     ik_error: () residual of the initial-pose IK (m + rad).
+    ik_ok: () bool, `ik_error <= env.ik_tol` (a rollout that did not start where it should
+      is left out of the statistics, like an unstable one).
     finite: () bool, False when the rollout went unstable (then frozen at its last state).
   """
 
   placement_error: jax.Array
+  reference_miss: jax.Array
+  release_tracking: jax.Array
   tracking_error: jax.Array
   robot_effort: jax.Array
   human_effort: jax.Array
   peak_force: jax.Array
   saturation: jax.Array
   ik_error: jax.Array
+  ik_ok: jax.Array
   finite: jax.Array
 
 
@@ -95,6 +106,34 @@ def check_gains(gains: ImpedanceGains, d: int = 3, batch: tuple = ()) -> int:
   return t
 
 
+class Sums(NamedTuple):
+  """Running integrals and maxima over the physics steps of a rollout (all ())."""
+
+  robot_effort: jax.Array
+  human_effort: jax.Array
+  saturated_steps: jax.Array
+  peak_force: jax.Array
+
+
+class Carry(NamedTuple):
+  """The state of a rollout between physics steps.
+
+  Attributes:
+    d: mjx.Data. reading: the latest wrist sample (what the controller sees next).
+    f_b: (3,) the optimal partner's integrated force (model (b)).
+    grip: the partner's grip (`human.update_grip`). ok: () bool, still stable.
+    sums: Sums. rec: the Trajectory row recorded at the control step's first physics step.
+  """
+
+  d: object
+  reading: sensing.WristReading
+  f_b: jax.Array
+  grip: tuple
+  ok: jax.Array
+  sums: Sums
+  rec: tuple
+
+
 def rollout(env: Env, gains: ImpedanceGains, task: tasks_lib.Task,
             human: human_lib.HumanParams, key: jax.Array, q0: jax.Array | None = None
             ) -> RolloutResult:
@@ -105,7 +144,8 @@ def rollout(env: Env, gains: ImpedanceGains, task: tasks_lib.Task,
     gains: ImpedanceGains with a T axis (riccati/converged unused).
     task: one Task (start/target frames); the partner (model (a)) carries the handle from
       where they grip it at the grasp to `target_pos` plus the grip's offset from `ee`.
-    human: one HumanParams.
+    human: one HumanParams (its grasp/release times are also when the object is lifted and
+      set down, `sims.payload`).
     key: PRNG key (sensor noise).
     q0: (nv,) initial joints; default: IK to `gains.reference[0, :3]` from the home pose.
 
@@ -125,69 +165,72 @@ def rollout(env: Env, gains: ImpedanceGains, task: tasks_lib.Task,
   if q0 is None:
     q0, ik_err = ik.solve_ik(sm, gains.reference[0, :3], iters=env.ik_iters)
   rot_des = ik.home_orientation(sm, dtype)
-  d0 = physics.sense_state(sm, make_data(sm, q0))
   dt = jnp.asarray(env.physics_dt, dtype)
   zeros3 = jnp.zeros(3, dtype)
 
-  def physics_step(carry, sub, g, t0, key_t):
-    d, f_meas, f_b, grip, ok, acc, rec = carry
+  def physics_step(c: Carry, sub, g, t0, key_t):
     t = t0 + sub * dt
-    d = physics.sense_state(sm, d)
-    ee = control.ee_state(sm, d)
+    st = interaction.sense(env, human, t, c.d)
+    ee = st.ee
+    f_meas = c.reading.force
     zeta = jnp.concatenate([ee.x, ee.xd, f_meas])
     u = control.impedance_command(g, zeta)
-    trq = control.osc_torque(sm, env.osc, d, ee, u, f_meas, rot_des)
-    p_h = d.site_xpos[sm.handle_site]
-    v_h = ee.xd + jnp.cross(ee.omega, p_h - ee.x)
-    grip = human_lib.update_grip(human, t, grip, p_h, ee.x)
-    f_a = human_lib.path_force(human, t, p_h, v_h, grip[0], task.target_pos + grip[1])
-    f_h = human_lib.applied_force(human, t, f_a, f_b)
-    xfrc = jnp.zeros((sm.mx.nbody, 6), dtype).at[sm.object_body].set(
-        physics.point_wrench(d, sm.object_body, p_h, f_h).astype(dtype))
-    d_new, f_new = physics.advance(sm, d, trq.tau, xfrc)
-    if env.noise_std > 0:
-      f_new = sensing.add_noise(f_new, jax.random.fold_in(key_t, sub), env.noise_std)
+    trq = control.osc_torque(st.sm, env.osc, st.d, ee, u, f_meas, rot_des,
+                             torque=c.reading.torque, gravity=interaction.gravity_torque(st))
+    f_h, grip = interaction.partner(st, human, t, c.grip, task.target_pos, c.f_b)
+    out = interaction.advance(env, st, trq.tau, interaction.handle_wrench(st, f_h),
+                              jax.random.fold_in(key_t, sub))
     held = (t >= human.grasp_time) & (t <= human.release_time)
     v = human_lib.optimal_rate(g.human_gain, g.human_feedforward, zeta, g.reference)
-    f_b_new = jnp.where(held, f_b + dt * v, zeros3)
-    good = (jnp.all(jnp.isfinite(d_new.qpos)) & jnp.all(jnp.isfinite(d_new.qvel))
-            & jnp.all(jnp.isfinite(f_new)) & jnp.all(jnp.isfinite(f_b_new))
-            & (jnp.max(jnp.abs(d_new.qvel)) < env.vel_limit))
-    ok_new = ok & good
-    keep = lambda new, old: jnp.where(ok_new, new, old)
-    d_new = d_new.replace(qpos=keep(d_new.qpos, d.qpos), qvel=keep(d_new.qvel, d.qvel))
-    step_acc = jnp.stack([jnp.sum(u * u) * dt, jnp.sum(f_h * f_h) * dt,
-                          trq.saturated.astype(dtype), jnp.linalg.norm(f_meas)])
-    step_acc = jnp.where(ok_new, step_acc, 0.0)
-    acc = jnp.concatenate([acc[:3] + step_acc[:3], jnp.maximum(acc[3:], step_acc[3:])])
-    now = (ee.x, ee.xd, f_meas, d.qpos, trq.tau, u, f_h)
-    rec = jax.tree.map(lambda r, n: jnp.where(sub == 0, n, r), rec, now)
-    out = (d_new, keep(f_new, f_meas), keep(f_b_new, f_b), grip, ok_new, acc, rec)
-    return physics.like(out, carry), None
+    f_b_new = jnp.where(held, c.f_b + dt * v, zeros3)
+    ok = c.ok & out.good & jnp.all(jnp.isfinite(f_b_new))
+    keep = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
+    live = ok.astype(dtype)
+    sums = Sums(c.sums.robot_effort + live * jnp.sum(u * u) * dt,
+                c.sums.human_effort + live * jnp.sum(f_h * f_h) * dt,
+                c.sums.saturated_steps + live * trq.saturated.astype(dtype),
+                jnp.maximum(c.sums.peak_force, live * jnp.linalg.norm(f_meas)))
+    now = (ee.x, ee.xd, f_meas, c.reading.raw_force, st.d.qpos, trq.tau, u, f_h)
+    rec = jax.tree.map(lambda r, n: jnp.where(sub == 0, n, r), c.rec, now)
+    new = Carry(interaction.freeze(ok, out.d, c.d),
+                jax.tree.map(keep, out.reading, c.reading), keep(f_b_new, c.f_b), grip, ok,
+                sums, rec)
+    return physics.like(new, c), None
 
   def control_step(carry, xs):
     g, step, key_t = xs
     t0 = step * env.control_dt
-    body = lambda c, sub: physics_step(c, sub, g, t0, key_t)
+    body = lambda c, sub: physics_step(c, sub, g, t0, key_t)  # noqa: E731
     carry, _ = jax.lax.scan(body, carry, jnp.arange(env.n_sub))
-    return carry, carry[-1]
+    return carry, carry.rec
 
   if env.checkpoint:
     control_step = jax.checkpoint(control_step)
   nv = sm.nv
-  rec0 = (zeros3, zeros3, zeros3, jnp.zeros(nv, dtype), jnp.zeros(nv, dtype), zeros3, zeros3)
+  d0 = interaction.sense(env, human, jnp.zeros((), dtype), make_data(sm, q0)).d
+  rec0 = (zeros3, zeros3, zeros3, zeros3, jnp.zeros(nv, dtype), jnp.zeros(nv, dtype), zeros3,
+          zeros3)
   grip0 = (d0.site_xpos[sm.handle_site], d0.site_xpos[sm.handle_site] - d0.site_xpos[sm.ee_site])
-  carry0 = (d0, zeros3, zeros3, grip0, jnp.asarray(True), jnp.zeros(4, dtype), rec0)
+  zero = jnp.zeros((), dtype)
+  carry0 = Carry(d0, sensing.WristReading(zeros3, zeros3, zeros3, zeros3), zeros3, grip0,
+                 jnp.asarray(True), Sums(zero, zero, zero, zero), rec0)
   xs = (gains, jnp.arange(n_steps), jax.random.split(key, n_steps))
-  (_, _, _, _, ok, acc, _), rec = jax.lax.scan(control_step, carry0, xs)
-  x, xd, f, q, tau, u, f_h = rec
+  last, rec = jax.lax.scan(control_step, carry0, xs)
+  x, xd, f, f_raw, q, tau, u, f_h = rec
   time = jnp.arange(n_steps, dtype=dtype) * env.control_dt
-  traj = Trajectory(time, x, xd, f, q, tau, u, f_h)
+  traj = Trajectory(time, x, xd, f, f_raw, q, tau, u, f_h)
   i_rel = jnp.clip(jnp.round(human.release_time / env.control_dt), 0, n_steps - 1)
-  placement = jnp.linalg.norm(x[i_rel.astype(jnp.int32)] - task.target_pos)
+  i_rel = i_rel.astype(jnp.int32)
+  ref_rel = gains.reference[i_rel, :3]
   tracking = jnp.sqrt(jnp.mean(jnp.sum((x - gains.reference[:, :3]) ** 2, axis=-1)))
-  metrics = Metrics(placement, tracking, acc[0], acc[1], acc[3],
-                    acc[2] / (n_steps * env.n_sub), ik_err, ok)
+  s = last.sums
+  metrics = Metrics(
+      placement_error=jnp.linalg.norm(x[i_rel] - task.target_pos),
+      reference_miss=jnp.linalg.norm(ref_rel - task.target_pos),
+      release_tracking=jnp.linalg.norm(x[i_rel] - ref_rel),
+      tracking_error=tracking, robot_effort=s.robot_effort, human_effort=s.human_effort,
+      peak_force=s.peak_force, saturation=s.saturated_steps / (n_steps * env.n_sub),
+      ik_error=ik_err, ik_ok=ik_err <= env.ik_tol, finite=last.ok)
   return RolloutResult(traj, metrics)
 
 
@@ -229,20 +272,27 @@ def rollout_batch(env: Env, gains: ImpedanceGains, tasks: tasks_lib.Task,
   return _batched(axis, options)(env, gains, tasks, humans, keys)
 
 
+def valid(metrics: Metrics) -> np.ndarray:
+  """(B,) bool: the rollouts that count in statistics (stable, and started where asked)."""
+  return np.asarray(metrics.finite, bool) & np.asarray(metrics.ik_ok, bool)
+
+
 def summarize(metrics: Metrics) -> dict:
-  """Batch summary: counts and means over the finite rollouts only (NaN-safe).
+  """Batch summary: counts, and means over the valid rollouts only (NaN-safe).
 
   Args:
     metrics: Metrics with a leading B axis.
 
   Returns:
-    dict with `n`, `n_not_finite`, and `mean_<field>` for every float metric (NaN when no
-    rollout is finite).
+    dict with `n`, `n_not_finite` (unstable), `n_ik_failed` (initial pose not reached),
+    `n_valid`, and `mean_<field>` for every float metric over the valid rollouts (NaN when
+    none is valid).
   """
-  ok = np.asarray(metrics.finite, bool)
-  out = {"n": int(ok.size), "n_not_finite": int(ok.size - ok.sum())}
+  ok = valid(metrics)
+  out = {"n": int(ok.size), "n_not_finite": int(np.sum(~np.asarray(metrics.finite, bool))),
+         "n_ik_failed": int(np.sum(~np.asarray(metrics.ik_ok, bool))), "n_valid": int(ok.sum())}
   for name, value in metrics._asdict().items():
-    if name == "finite":
+    if name in ("finite", "ik_ok"):
       continue
     v = np.asarray(value, np.float64)[ok]
     out[f"mean_{name}"] = float(np.mean(v)) if v.size else float("nan")

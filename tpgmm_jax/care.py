@@ -298,8 +298,13 @@ def solve_care_result(a, b, q, r, *, max_iter: int = 40, refine: int = 1,
 
 
 def solve_care(a, b, q, r, **kwargs) -> jax.Array:
-  """The stabilizing solution S (n, n) of Eq. (21); see `solve_care_result` for arguments."""
-  return solve_care_result(a, b, q, r, **kwargs).S
+  """The stabilizing solution S (n, n) of Eq. (21); see `solve_care_result` for arguments.
+
+  Without the diagnostics, a failed solve (not stabilizable, budget spent) is all NaN, so
+  it cannot pass for a solution; `solve_care_result` gives S with its `converged` flag.
+  """
+  res = solve_care_result(a, b, q, r, **kwargs)
+  return jnp.where(res.converged, res.S, jnp.nan)
 
 
 def count_failed(result) -> jax.Array:

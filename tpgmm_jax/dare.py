@@ -167,5 +167,10 @@ def solve_dare_result(a, b, q, r, *, max_iter: int = 60, rtol: float | None = No
 
 
 def solve_dare(a, b, q, r, **kwargs) -> jax.Array:
-  """The stabilizing DARE solution S (n, n); see `solve_dare_result` for arguments."""
-  return solve_dare_result(a, b, q, r, **kwargs).S
+  """The stabilizing DARE solution S (n, n); see `solve_dare_result` for arguments.
+
+  A failed solve is all NaN (it cannot pass for a solution); `solve_dare_result` gives S
+  with its `converged` flag.
+  """
+  res = solve_dare_result(a, b, q, r, **kwargs)
+  return jnp.where(res.converged, res.S, jnp.nan)

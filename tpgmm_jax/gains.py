@@ -12,6 +12,23 @@ sensors' variance per block (position, velocity, force) bounds Q by `diag(1 / fl
 bounds the Riccati solution, hence every gain, by the one of that Q (the CARE solution is
 monotone in Q).
 
+Force coupling (`coupling`). Eq. (18) inverts the whole GMR covariance, so the
+correlations the demonstrations show between force and motion (0.8-0.9 from five
+demonstrations) become cross terms of Q, and the Riccati gain honours them by moving x
+against the measured force: K^F reaches 3-9, where K^F > I means the robot pushes back
+harder than it is pushed. Eq. (16) says u cannot change f (`f' = v`), so that reverses the
+causality that produced the data; against a partner of stiffness k_h the coupled stiffness
+`sym(K^P + k_h (I - K^F))` turns negative (statically unstable). Two modes:
+  "passive" (default): the (x, xd)-f cross-covariance is dropped before `Q = Sigmahat^{-1}`
+    (the force's own variance and the kinematics' stay as learned), and the symmetric part
+    of K^F is bounded by `force_gain_bound` (1: the force feedback may cancel the partner's
+    push, never reverse it), by scaling K^F down where the bound is exceeded. So
+    `sym(I - K^F) >= 0` at every step: the force port adds no stiffness of its own sign.
+    Dropping the cross terms alone gives eigenvalues of K^F in (0, 1) (checked in the tests
+    against scipy); the bound catches the few percent by which the symmetric part of a
+    non-symmetric K^F can still exceed 1.
+  "full": the paper's Eq. (18) unchanged.
+
 Feedforward (Eq. (22); its signs are garbled in the paper, so derived here). With
 `e = zeta - zetabar`, `e' = A e + B nu + c`, `c = A zetabar - zetabar'`, and the value
 `V(e) = e^T S e - 2 d^T e`, stationarity of the HJB equation in e gives
@@ -57,6 +74,7 @@ from tpgmm_jax.system import discretize, force_augmented_system
 from tpgmm_jax.types import ImpedanceGains
 
 _MODES = ("infinite", "finite", "finite_ode")
+COUPLINGS = ("passive", "full")
 
 
 def default_cov_reg(dtype) -> float:
@@ -128,6 +146,33 @@ def floor_covariance(covariance, floor):
   return covariance + jnp.diag(diag)
 
 
+def decouple_force(covariance):
+  """(..., n, n) the covariance without its (x, xd)-f cross blocks ("passive" coupling).
+
+  The kinematic block (x, xd) and the force block f keep their learned values; the
+  correlations between them are set to 0, so `Q = Sigmahat^{-1}` has no force-motion terms.
+  """
+  covariance = jnp.asarray(covariance)
+  n = covariance.shape[-1]
+  if n % 3 != 0:
+    raise ValueError(f"covariance: expected n = 3 d (blocks x, xd, f), got n = {n}")
+  k = 2 * (n // 3)
+  mask = np.ones((n, n), bool)
+  mask[:k, k:] = mask[k:, :k] = False
+  return jnp.where(mask, covariance, 0.0)
+
+
+def bound_force_gain(force_gain, bound):
+  """(..., d, d) K^F scaled so that the symmetric part's largest eigenvalue is <= bound.
+
+  `K^F <- K^F * bound / max(lambda_max(sym K^F), bound)`: unchanged where it already is
+  within the bound (and then with the gradient of K^F alone).
+  """
+  lam = jnp.linalg.eigvalsh(care.sym(force_gain))[..., -1]
+  scale = bound / jnp.maximum(lam, bound)
+  return force_gain * scale[..., None, None]
+
+
 def r_from_log_diag(log_diag):
   """A diagonal SPD R from its log-diagonal: (m,) -> (m, m) `diag(exp(log_diag))`."""
   log_diag = jnp.asarray(log_diag)
@@ -164,6 +209,12 @@ def _check(reference, covariance, r, dt, mode):
   _check_psd("covariance", covariance)
   if mode not in _MODES:
     raise ValueError(f"mode: expected one of {_MODES}, got {mode!r}")
+  if _validate.is_concrete(covariance):
+    tr = np.trace(np.asarray(covariance, np.float64), axis1=-2, axis2=-1)
+    if np.any(tr <= 0):
+      raise ValueError(f"covariance: expected a non-zero covariance at every step, got "
+                       f"{int(np.sum(tr <= 0))} all-zero step(s) (Q = Sigmahat^-1 is "
+                       f"undefined there; pass cov_floor to bound it)")
   if np.ndim(dt) != 0 or (_validate.is_concrete(dt) and not float(dt) > 0):
     raise ValueError(f"dt: expected a positive scalar time step, got {dt!r}")
   return t, d
@@ -171,7 +222,8 @@ def _check(reference, covariance, r, dt, mode):
 
 def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
                     reference_rate=None, feedforward: bool = True, cov_reg=None,
-                    cov_floor=None, substeps: int = 4, max_iter: int = 40, refine: int = 1) -> ImpedanceGains:
+                    cov_floor=None, coupling: str = "passive", force_gain_bound: float = 1.0,
+                    substeps: int = 4, max_iter: int = 40, refine: int = 1) -> ImpedanceGains:
   """The paper's controller for a whole trajectory, Eqs. (5), (18)-(22).
 
   Args:
@@ -187,6 +239,8 @@ def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
     cov_reg: relative covariance regularizer, see `precision_from_covariance`.
     cov_floor: None, or (3,) / (n,) variances added to the covariance's diagonal before
       `Q = Sigmahat^{-1}` (Eq. (18)), see `floor_covariance`; bounds Q by `diag(1 / floor)`.
+    coupling: "passive" (default) or "full" (the paper), see the module docstring.
+    force_gain_bound: the bound on `lambda_max(sym K^F)` of "passive" coupling (> 0).
     substeps: RK4 substeps per interval ("finite_ode").
     max_iter, refine: Riccati solver budgets (care.solve_care_result).
 
@@ -198,9 +252,14 @@ def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
     rows (u, v) and the gains are the discrete-time `K_t` rows.
 
   Raises:
-    ValueError: bad shapes, non-finite values, non-SPD R or covariance, unknown mode.
+    ValueError: bad shapes, non-finite values, non-SPD R or covariance (or an all-zero
+      one), unknown mode or coupling.
   """
   t, d = _check(reference, covariance, r, dt, mode)
+  if coupling not in COUPLINGS:
+    raise ValueError(f"coupling: expected one of {COUPLINGS}, got {coupling!r}")
+  if not (np.ndim(force_gain_bound) == 0 and float(force_gain_bound) > 0):
+    raise ValueError(f"force_gain_bound: expected a positive scalar, got {force_gain_bound!r}")
   dtype = jnp.result_type(reference, covariance, r)
   reference = jnp.asarray(reference, dtype)
   covariance = jnp.asarray(covariance, dtype)
@@ -208,6 +267,8 @@ def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
   a, b = force_augmented_system(d, dtype)
   if cov_floor is not None:
     covariance = floor_covariance(covariance, cov_floor)
+  if coupling == "passive":
+    covariance = decouple_force(covariance)
   q = jax.vmap(lambda c: precision_from_covariance(c, cov_reg))(covariance)
   if reference_rate is None:
     rate = (jnp.gradient(reference, jnp.asarray(dt, dtype), axis=0) if t > 1
@@ -253,11 +314,18 @@ def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
     s, k_full, ff = sol.S, sol.K, sol.feedforward
     ok = s_end.converged & jnp.all(jnp.isfinite(s), axis=(-1, -2))
 
+  force_gain = k_full[:, :d, 2 * d:]
+  if coupling == "passive":
+    force_gain = bound_force_gain(force_gain, jnp.asarray(force_gain_bound, dtype))
+  # A non-finite gain is a failed step, whatever the solver said (a NaN never goes unflagged).
+  finite = (jnp.all(jnp.isfinite(k_full), axis=(-1, -2)) & jnp.all(jnp.isfinite(ff), axis=-1)
+            & jnp.all(jnp.isfinite(force_gain), axis=(-1, -2)))
+  ok = ok & finite
   return ImpedanceGains(
       reference=reference,
       stiffness=k_full[:, :d, :d],
       damping=k_full[:, :d, d:2 * d],
-      force_gain=k_full[:, :d, 2 * d:],
+      force_gain=force_gain,
       feedforward=ff[:, :d],
       human_gain=k_full[:, d:, :],
       human_feedforward=ff[:, d:],

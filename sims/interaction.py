@@ -1,0 +1,108 @@
+"""One physics step of the cooperative transport, shared by the demonstrations and the rollouts.
+
+Both run the same world: the shared load (`sims.payload`), the partner at the handle
+(`sims.human`), MJX physics (`sims.physics`) and the wrist sensor (`sims.sensing`); they
+differ only in who chooses the joint torques (the learned controller, or the gravity-
+compensated arm guided by the teacher's hand). The stages of a step:
+
+  `sense(env, human, t, d)`      the loaded model at t, kinematics and the end-effector;
+  `partner(state, human, ...)`   the partner's force at the handle (models (a), (b), (c));
+  `advance(state, tau, ...)`     physics with that force, the wrist reading (noise added),
+                                 and the stability check.
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from sims import control, human as human_lib, payload, physics, sensing
+from sims.env import Env
+from sims.model import SimModel
+
+
+class StepState(NamedTuple):
+  """The world at the start of a physics step.
+
+  Attributes:
+    sm: the model loaded with the lifted share of the object (`payload.loaded`).
+    d: mjx.Data after `physics.sense_state` with it.
+    ee: the end-effector's `control.EEState`.
+    lift: () the lifted fraction of the object.
+    support: (3,) N, the partner's share of the weight at the handle.
+  """
+
+  sm: SimModel
+  d: mjx.Data
+  ee: control.EEState
+  lift: jax.Array
+  support: jax.Array
+
+
+def sense(env: Env, human: human_lib.HumanParams, t: jax.Array, d: mjx.Data) -> StepState:
+  """Loads the object's lifted share at time t and runs the position and velocity stages."""
+  lift = payload.lift(human, t)
+  sm = payload.loaded(env.sm, lift)
+  d = physics.sense_state(sm, d)
+  return StepState(sm, d, control.ee_state(sm, d), lift, payload.support_force(env.sm, lift))
+
+
+def gravity_torque(state: StepState) -> jax.Array:
+  """(nv,) tau_g of the shared load (`payload.shared_gravity_torque`)."""
+  return payload.shared_gravity_torque(state.sm, state.d, state.support)
+
+
+def partner(state: StepState, human: human_lib.HumanParams, t: jax.Array, grip, target_pos,
+            f_b: jax.Array):
+  """The partner's active force at the handle (beyond holding their share).
+
+  Args:
+    grip: `human.update_grip`'s pair so far. target_pos: (3,) x^T. f_b: (3,) the integrated
+      optimal input of model (b).
+
+  Returns:
+    (f_h (3,) N, the updated grip).
+  """
+  sm, d, ee = state.sm, state.d, state.ee
+  p_h = d.site_xpos[sm.handle_site]
+  v_h = ee.xd + jnp.cross(ee.omega, p_h - ee.x)
+  grip = human_lib.update_grip(human, t, grip, p_h, ee.x)
+  f_a = human_lib.path_force(human, t, p_h, v_h, grip[0], target_pos + grip[1])
+  return human_lib.applied_force(human, t, f_a, f_b), grip
+
+
+def handle_wrench(state: StepState, f_h: jax.Array) -> jax.Array:
+  """(nbody, 6) xfrc_applied: the partner's force plus their support at the handle."""
+  sm, d = state.sm, state.d
+  p_h = d.site_xpos[sm.handle_site]
+  row = physics.point_wrench(d, sm.object_body, p_h, f_h + state.support)
+  return jnp.zeros((sm.mx.nbody, 6), d.qpos.dtype).at[sm.object_body].set(row.astype(d.qpos.dtype))
+
+
+class Outcome(NamedTuple):
+  """After a physics step: d (next mjx.Data, kinematics still of the step's start), reading
+  (the wrist sample, noise on its compensated force), good (() bool: finite and within the
+  joint-speed limit)."""
+
+  d: mjx.Data
+  reading: sensing.WristReading
+  good: jax.Array
+
+
+def advance(env: Env, state: StepState, tau: jax.Array, xfrc: jax.Array,
+            key: jax.Array) -> Outcome:
+  """Physics, the wrist reading (with `env.noise_std` on the compensated force) and the check."""
+  d_new, reading = physics.advance(state.sm, state.d, tau, xfrc, state.support)
+  if env.noise_std > 0:
+    reading = reading._replace(force=sensing.add_noise(reading.force, key, env.noise_std))
+  good = (jnp.all(jnp.isfinite(d_new.qpos)) & jnp.all(jnp.isfinite(d_new.qvel))
+          & jnp.all(jnp.isfinite(reading.force)) & jnp.all(jnp.isfinite(reading.torque))
+          & (jnp.max(jnp.abs(d_new.qvel)) < env.vel_limit))
+  return Outcome(d_new, reading, good)
+
+
+def freeze(good: jax.Array, new: mjx.Data, old: mjx.Data) -> mjx.Data:
+  """`new` where good, else the joint state of `old` (an unstable lane stops moving)."""
+  keep = lambda n, o: jnp.where(good, n, o)  # noqa: E731
+  return new.replace(qpos=keep(new.qpos, old.qpos), qvel=keep(new.qvel, old.qvel))
