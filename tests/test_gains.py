@@ -215,9 +215,25 @@ def test_vmap_over_trajectories_and_r_and_float32():
     np.testing.assert_allclose(batch.feedforward[i], one.feedforward, rtol=1e-9, atol=1e-9)
   b32 = f(*(jnp.asarray(x, jnp.float32) for x in (refs, covs, rs)))
   assert b32.stiffness.dtype == jnp.float32 and bool(jnp.all(b32.converged))
-  rel = np.abs(np.asarray(b32.stiffness, np.float64) - batch.stiffness) / np.max(
-      np.abs(batch.stiffness))
-  assert np.max(rel) < 1e-4
+  # float32 against float64 at the same covariance regularizer, so that only rounding is
+  # measured. Each dtype's default (gains.default_cov_reg: 1e-6 float32, 1e-12 float64) adds
+  # reg tr(Sigma)/n I to Sigma: at 1e-6 that raises Sigma's smallest eigenvalue (1e-3) by
+  # 1.9e-4 relative. Against `batch` (float64's own default) the stiffness moved by 1.0e-4 of
+  # its largest entry from that bias alone (Eq. (18) with the full covariance), the former
+  # bound: the CPU passed at 9.96e-5, an H200 (jax 0.11.2) failed at 1.007e-4, the two
+  # differing by rounding of ~1e-6.
+  # Bound: Q = Sigma^{-1} by a backward-stable Cholesky solve has relative error up to about
+  # eps32 cond(Sigma) (1.2e-4 here; cond(Sigma) = 1e3 bounds that of any block-diagonal part
+  # of Sigma too), and S (the CARE solution, monotone in Q) and K = R^{-1} B^T S inherit it.
+  # Measured on the CPU (jax 0.10.2, full covariance): Q 2.4e-5, stiffness 1.0e-5.
+  # Not TF32: every matmul is Precision.HIGHEST; emulating TF32 in them gave 4e-4 and CARE
+  # steps that did not converge, which the `converged` assert above catches.
+  f64_reg32 = jax.jit(jax.vmap(functools.partial(
+      gains.impedance_gains, dt=DT, cov_reg=gains.default_cov_reg(jnp.float32))))
+  ref32 = f64_reg32(refs, covs, rs)
+  rel = np.abs(np.asarray(b32.stiffness, np.float64) - ref32.stiffness) / np.max(
+      np.abs(ref32.stiffness))
+  assert np.max(rel) < np.finfo(np.float32).eps * np.max(np.linalg.cond(covs))
 
 
 def test_r_parameterizations():
