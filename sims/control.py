@@ -4,15 +4,22 @@ Eq. (2): `tau = J^T Lambda u + tau_g` with `Lambda = (J H^{-1} J^T)^{-1}`, compu
 (never an explicit inverse) and damped, `Lambda = (J H^{-1} J^T + lambda_d I)^{-1}`, so that it
 stays bounded near singular poses. When the arm has the DOF (nv >= 6), J is the 6-row
 Jacobian of the `ee` site and the rotational rows get a stiff PD term holding the orientation
-the arm had at its home pose (Section VI-A: "the orientation of the end-effector is fixed");
-the remaining null space (the WAM's redundant joint) is damped through the dynamically
+the arm had at its home pose (Section VI-A: "the orientation of the end-effector is fixed").
+While the object is carried the hold fades out (`hold = 1 - lift`, `sims.payload`): the
+partner holds the far end of a 1 m object, and the WAM's wrist (J5/J6 rated 6.9 N m, J7
+1.36 N m) cannot hold its pitch or yaw against more than about 7 N (1.4 N for yaw) at the
+other end, which a partner's own preference of height or heading easily exceeds; so the
+object pivots at the grip and the partner steers its orientation, while the robot's grip
+carries its share of the load as a force (`sims.payload`: the share puts no moment on the
+grip). Empty-handed (approach, retreat) the orientation is held.
+The remaining null space (the WAM's redundant joint) is damped through the dynamically
 consistent projector `N^T = I - J^T Lambda J H^{-1}`. Torques are clipped to the limits; the
 clip is reported.
 
 Inertia shaping (option `shape_inertia`, on by default): with Eq. (2) alone an external
 force f at the end-effector accelerates it by `Lambda^{-1} f`, not by f as Eq. (16) assumes.
-Adding `J^T (Lambda [f; 0] - [f; m_f])` makes it `xdd = u + f` (and leaves the held
-orientation unaffected by the partner's moment m_f), the unit-mass model of Eq. (16)
+Adding `J^T (Lambda [f; 0] - [f; hold m_f])` makes it `xdd = u + f` (and, as far as the
+orientation is held, cancels the partner's moment m_f), the unit-mass model of Eq. (16)
 (NOTATION.md, Section III). f and m_f are the payload-compensated wrist force and moment
 (`sims.sensing`): the partner's wrench, not the raw reading with the object's own inertia in
 it. Without shaping the plant is `xdd = u + Lambda^{-1} f` (the option stays, to measure).
@@ -40,7 +47,11 @@ class OSCConfig:
     singular_damping: 1/kg, `lambda_d` added to `J H^{-1} J^T` before the solve.
     orient_stiffness: 1/s^2, rotational stiffness of the orientation hold (acceleration per rad).
     orient_damping: 1/s, rotational damping of the orientation hold.
-    null_damping: N m s/rad, joint damping projected into the null space (redundant arms).
+    null_damping: 1/s, damping rate of the null-space motion (redundant arms): the torque
+      `-null_damping H qd` projected into the null space, so that it damps every joint at the
+      same rate whatever its inertia (the explicit step needs `physics_dt * rate < 2`; the
+      empty-handed WAM's J7 has about 4e-4 kg m^2, which a fixed 1 N m s/rad would overdrive).
+    hold_yaw: also hold the rotation about the vertical (else roll and pitch only).
     shape_inertia: add `J^T (Lambda [f; 0] - [f; m_f])` so that `xdd = u + f` (Eq. (16)).
     compensate: "gravity" (Eq. (2)'s tau_g) or "bias" (gravity plus Coriolis/centrifugal).
   """
@@ -48,7 +59,8 @@ class OSCConfig:
   singular_damping: float = 1e-3
   orient_stiffness: float = 400.0
   orient_damping: float = 40.0
-  null_damping: float = 1.0
+  null_damping: float = 10.0
+  hold_yaw: bool = True
   shape_inertia: bool = True
   compensate: str = "gravity"
 
@@ -119,7 +131,7 @@ class Torque(NamedTuple):
 
 def osc_torque(sm: SimModel, cfg: OSCConfig, d: mjx.Data, ee: EEState, u: jax.Array,
                f: jax.Array, rot_des: jax.Array, *, torque: jax.Array | None = None,
-               gravity: jax.Array | None = None) -> Torque:
+               gravity: jax.Array | None = None, hold: jax.Array | float = 1.0) -> Torque:
   """Eq. (2) with the orientation hold, null-space damping and the inertia shaping.
 
   Args:
@@ -132,6 +144,9 @@ def osc_torque(sm: SimModel, cfg: OSCConfig, d: mjx.Data, ee: EEState, u: jax.Ar
     torque: (3,) compensated wrist moment about `ee` (N m), for the shaping of arms that hold
       their orientation; default 0.
     gravity: (nv,) Eq. (2)'s tau_g; default `gravity_torque(sm, d)`.
+    hold: () in [0, 1], the strength of the orientation hold: its PD command and the
+      cancellation of the measured moment are scaled by it (`1 - lift` while carrying, see
+      the module docstring).
 
   Returns:
     Torque: the clipped torques and whether any joint hit its limit.
@@ -139,17 +154,19 @@ def osc_torque(sm: SimModel, cfg: OSCConfig, d: mjx.Data, ee: EEState, u: jax.Ar
   h = mjx.full_m(sm.mx, d)
   zeros = jnp.zeros(3, f.dtype)
   if sm.hold_orientation:
-    a_rot = (cfg.orient_stiffness * orientation_error(ee.rot, rot_des)
-             - cfg.orient_damping * ee.omega)
-    jac = jnp.concatenate([ee.jacp, ee.jacr], axis=0)
+    rows = 3 if cfg.hold_yaw else 2  # world x, y (roll, pitch), and z (yaw) if held
+    a_rot = hold * (cfg.orient_stiffness * orientation_error(ee.rot, rot_des)
+                    - cfg.orient_damping * ee.omega)[:rows]
+    jac = jnp.concatenate([ee.jacp, ee.jacr[:rows]], axis=0)
     acc = jnp.concatenate([u, a_rot])
-    f_unit = jnp.concatenate([f, zeros])  # the force Eq. (16) lets through, at unit mass
-    f_meas = jnp.concatenate([f, zeros if torque is None else torque])  # the measured wrench
+    f_unit = jnp.concatenate([f, zeros[:rows]])  # the force Eq. (16) lets through
+    m_f = zeros if torque is None else hold * torque
+    f_meas = jnp.concatenate([f, m_f[:rows]])  # the measured wrench on the held rows
   else:
     jac, acc, f_unit, f_meas = ee.jacp, u, f, f
   m = jac.shape[0]
   null = sm.nv > m
-  v_null = -cfg.null_damping * d.qvel
+  v_null = -cfg.null_damping * (h @ d.qvel)
   rhs = jnp.concatenate([jac.T, v_null[:, None]], axis=1) if null else jac.T
   hinv = jnp.linalg.solve(h, rhs)
   a_mat = jac @ hinv[:, :m] + cfg.singular_damping * jnp.eye(m, dtype=h.dtype)

@@ -1,10 +1,11 @@
 """Kinesthetic demonstrations of the cooperative transport (Section VI-A), simulated.
 
-What a demonstration is: the arm runs gravity compensation only (`tau = tau_g` of Eq. (2),
-which includes the carried object, plus a little joint friction `-c qd`), and a simulated
-TEACHER guides it by hand: a wrench on the last link at the end-effector point,
-`F_t = K_t (x_plan - x) + D_t (xd_plan - xd)` (and, for arms with the DOF, a rotational
-spring-damper keeping the end-effector's orientation, as a teacher's grip on the wrist does).
+What a demonstration is: the arm runs in teaching mode -- gravity compensation of the arm
+and of its share of the object (`tau_g` of Eq. (2), `sims.payload`), a little joint friction
+`-c qd`, and, for arms with the DOF, the end-effector's orientation held by the controller
+(Section VI-A: the orientation is fixed, until the object is lifted, `sims.control`; Eq. (2) with u = 0) -- and a simulated TEACHER
+guides it by hand: a force on the last link at the end-effector point,
+`F_t = K_t (x_plan - x) + D_t (xd_plan - xd)`.
 Meanwhile the PARTNER (`sims.human`, model (a)) carries the object's other end. The
 teacher's plan has five phases, times as fractions of the duration:
   1. approach (0 -> ~0.22): from a pre-grasp point 10 % of the reach behind and above the
@@ -13,7 +14,9 @@ teacher's plan has five phases, times as fractions of the duration:
   3. carry (~0.30 -> ~0.70): a bell-shaped path from `x^S` to `x^T` raised in z by a
      per-demonstration height (uniform in `height`, fraction of the reach);
   4. release (~0.78): the partner lets go (the force ramps out);
-  5. retreat (~0.80 -> ~0.98): away from `x^T` along a direction in the TARGET frame.
+  5. retreat (~0.85 -> ~0.98): away from `x^T` along a direction in the TARGET frame, once
+     the object is released (the robot lets go, then moves away: the retreat never starts
+     before the release, whatever the jitter).
 Phase times are jittered per demonstration; the partner's own plan has its own timing lead
 or lag and height error, which is what the sensed force records. The object is lifted at the
 grasp and set down at the release (`sims.payload`): the arm approaches and retreats
@@ -39,6 +42,10 @@ from sims import control, human as human_lib, ik, interaction, physics, tasks as
 from sims.env import Env
 from sims.model import make_data
 from tpgmm_jax.task_frames import task_frames as make_frames
+
+
+# The arm's controller while the teacher guides it (`_demo`): Eq. (2) with u = 0.
+_TEACHING = control.OSCConfig(shape_inertia=False)
 
 
 class Demos(NamedTuple):
@@ -91,13 +98,14 @@ def _teacher_plan(tp: TeacherParams, t, task: tasks_lib.Task, o_app, o_ret):
 
 
 def _demo(env: Env, task, tp: TeacherParams, hp: human_lib.HumanParams, key, *, n_samples,
-          rec_sub, o_app, o_ret, k_t, d_t, k_r, d_r, friction):
+          rec_sub, o_app, o_ret, k_t, d_t, friction):
   sm = env.sm
   dtype = sm.mx.opt.timestep.dtype
   dt = jnp.asarray(sm.physics_dt, dtype)
   a_s = task.start_pos + task.start_rot @ o_app
   q0, _ = ik.solve_ik(sm, a_s, iters=env.ik_iters)
   rot_des = ik.home_orientation(sm, dtype)
+  zeros3 = jnp.zeros(3, dtype)
   d0 = make_data(sm, q0)
 
   def step(carry, k):
@@ -108,12 +116,14 @@ def _demo(env: Env, task, tp: TeacherParams, hp: human_lib.HumanParams, key, *, 
     p, v = _teacher_plan(tp, t, task, o_app, o_ret)
     f_teach = k_t * (p - ee.x) + d_t * (v - ee.xd)
     wrench = physics.point_wrench(st.d, sm.link_body, ee.x, f_teach)
-    if sm.hold_orientation:
-      torque = k_r * control.orientation_error(ee.rot, rot_des) - d_r * ee.omega
-      wrench = wrench.at[3:].add(torque)
     f_h, grip = interaction.partner(st, hp, t, grip, task.target_pos, 0.0)
     xfrc = interaction.handle_wrench(st, f_h).at[sm.link_body].add(wrench.astype(dtype))
-    tau = interaction.gravity_torque(st) - friction * st.d.qvel
+    # The arm in teaching mode: the shared load's gravity compensation, and (arms with the
+    # DOF) the orientation held, with no translational command (u = 0, no shaping): the
+    # teacher's hand moves the end-effector against the arm's own inertia.
+    held = control.osc_torque(st.sm, _TEACHING, st.d, ee, zeros3, zeros3, rot_des,
+                              gravity=interaction.gravity_torque(st), hold=1.0 - st.lift)
+    tau = held.tau - friction * st.d.qvel
     out = interaction.advance(env, st, tau, xfrc, jax.random.fold_in(key, k))
     ok_new = ok & out.good
     d_new = interaction.freeze(ok_new, out.d, d)
@@ -184,7 +194,7 @@ def generate_demos(env: Env, key: jax.Array, n_demos: int = 5, *, n_samples: int
   kt = jax.random.split(k_t, 5)
   heights = u(k_h, height[0], height[1]) * sm.reach
   tp = TeacherParams(0.22 * duration + jit(kt[0]), 0.30 * duration + jit(kt[1]),
-                     0.70 * duration + jit(kt[2]), 0.80 * duration + jit(kt[3]),
+                     0.70 * duration + jit(kt[2]), 0.85 * duration + jit(kt[3]),
                      0.98 * duration + jit(kt[4]), heights)
   kp = jax.random.split(k_p, 3)
   lag = u(kp[0], partner_lag[0], partner_lag[1]) * duration
@@ -192,11 +202,10 @@ def generate_demos(env: Env, key: jax.Array, n_demos: int = 5, *, n_samples: int
   humans = humans._replace(
       path_start=tp.carry_start + lag, path_end=tp.carry_end + lag,
       peak_height=heights + 0.01 * sm.reach * jax.random.normal(kp[2], (n_demos,), dtype))
-  k_rot = 50.0 if sm.hold_orientation else 0.0
   run = lambda task, tp_i, hp, k: _demo(
       env, task, tp_i, hp, k, n_samples=n_samples, rec_sub=rec_sub,
       o_app=jnp.asarray(o_app, dtype), o_ret=jnp.asarray(o_ret, dtype), k_t=teacher_stiffness,
-      d_t=teacher_damping, k_r=k_rot, d_r=0.15 * k_rot, friction=friction)
+      d_t=teacher_damping, friction=friction)
   data, plan, ok = jax.jit(jax.vmap(run), compiler_options=compiler_options)(tasks, tp, humans, jax.random.split(k_n, n_demos))
   origins = jnp.stack([tasks.start_pos, tasks.target_pos], axis=1)
   rots = jnp.stack([tasks.start_rot, tasks.target_rot], axis=1)

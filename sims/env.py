@@ -40,7 +40,7 @@ class Env:
   checkpoint: bool
   vel_limit: float
   ik_iters: int
-  ik_tol: float = 1e-3
+  ik_tol: float = 5e-3
 
   @property
   def physics_dt(self) -> float:
@@ -50,7 +50,7 @@ class Env:
 def make_env(model_name: str = "arm3", *, physics_dt: float | None = None,
              control_dt: float = 0.04, osc: OSCConfig | None = None, noise_std: float = 0.0,
              checkpoint: bool = True, vel_limit: float = 50.0, ik_iters: int = 60,
-             ik_tol: float = 1e-3, dtype=jnp.float32) -> Env:
+             ik_tol: float = 5e-3, dtype=jnp.float32) -> Env:
   """Builds an Env.
 
   Args:

@@ -2,9 +2,10 @@
 
 Three models, combined in one vmappable parameter pytree:
   (a) a person carrying their end of the object along their own bell-shaped path from where
-      they gripped the handle at the grasp to the target (`x^T` plus the grip's offset from
-      the end-effector; minimum-jerk timing, a height bump), as an impedance pulling the
-      handle toward that plan: `f_a = K_h (p_plan - p_handle) + D_h (pd_plan - pd_handle)`;
+      they gripped the handle at the grasp to the target (`x^T` plus the handle's offset
+      from the end-effector, `partner_goal`; minimum-jerk timing, a height bump), as an
+      impedance pulling the handle toward that plan:
+      `f_a = K_h (p_plan - p_handle) + D_h (pd_plan - pd_handle)`;
   (b) the paper's optimal human input, Eq. (19) second block:
       `v = -human_gain (zeta - zetabar) + human_feedforward` is the RATE of the human's force
       (`f' = v`, Eq. (16)), integrated into the applied force `f_b`;
@@ -127,16 +128,32 @@ def engagement(h: HumanParams, t: jax.Array) -> jax.Array:
 
 
 def update_grip(h: HumanParams, t, grip, p_handle, x_ee):
-  """Where the partner grips: until the grasp, follows the handle; frozen from then on.
+  """Where the partner took the handle: follows the handle until the grasp, frozen from then.
 
   Args:
     grip: (handle position (3,), handle - ee offset (3,)) at the grasp (or so far).
 
   Returns:
-    The updated pair; the partner's plan runs from grip[0] to `x^T + grip[1]`.
+    The updated pair; the partner's plan runs from grip[0] to `partner_goal`.
   """
   before = t < h.grasp_time
   return (jnp.where(before, p_handle, grip[0]), jnp.where(before, p_handle - x_ee, grip[1]))
+
+
+def partner_goal(target_pos, grip, p_handle, x_ee, *, keep_orientation: bool):
+  """(3,) the handle's goal: where it is when the object is placed at the target.
+
+  The partner carries their end to the target plus the handle's offset from the robot's
+  grip, with the object oriented as they want it placed. With an arm that holds the
+  end-effector's orientation (`keep_orientation`, the WAM) that is the orientation at the
+  lift: the offset frozen at the grasp (`grip[1]`), so the partner's hand also steadies the
+  object's orientation. An arm that cannot hold it (arm3) turns the object with its pose;
+  a goal frozen at the grasp would ask for an orientation the arm does not take at the
+  target and the partner would pull against the placement, so the goal uses the current
+  offset.
+  """
+  offset = grip[1] if keep_orientation else p_handle - x_ee
+  return target_pos + offset
 
 
 def path_force(h: HumanParams, t, p_handle, v_handle, p0, p1) -> jax.Array:

@@ -58,8 +58,8 @@ def partner(state: StepState, human: human_lib.HumanParams, t: jax.Array, grip, 
   """The partner's active force at the handle (beyond holding their share).
 
   Args:
-    grip: `human.update_grip`'s pair so far. target_pos: (3,) x^T. f_b: (3,) the integrated
-      optimal input of model (b).
+    grip: `human.update_grip`'s pair so far. target_pos: (3,) x^T. f_b: (3,) the
+      integrated optimal input of model (b).
 
   Returns:
     (f_h (3,) N, the updated grip).
@@ -68,7 +68,9 @@ def partner(state: StepState, human: human_lib.HumanParams, t: jax.Array, grip, 
   p_h = d.site_xpos[sm.handle_site]
   v_h = ee.xd + jnp.cross(ee.omega, p_h - ee.x)
   grip = human_lib.update_grip(human, t, grip, p_h, ee.x)
-  f_a = human_lib.path_force(human, t, p_h, v_h, grip[0], target_pos + grip[1])
+  goal = human_lib.partner_goal(target_pos, grip, p_h, ee.x,
+                                keep_orientation=sm.hold_orientation)
+  f_a = human_lib.path_force(human, t, p_h, v_h, grip[0], goal)
   return human_lib.applied_force(human, t, f_a, f_b), grip
 
 

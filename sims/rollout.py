@@ -121,7 +121,7 @@ class Carry(NamedTuple):
   Attributes:
     d: mjx.Data. reading: the latest wrist sample (what the controller sees next).
     f_b: (3,) the optimal partner's integrated force (model (b)).
-    grip: the partner's grip (`human.update_grip`). ok: () bool, still stable.
+    grip: where the partner took the handle (`human.update_grip`). ok: () bool, still stable.
     sums: Sums. rec: the Trajectory row recorded at the control step's first physics step.
   """
 
@@ -143,7 +143,7 @@ def rollout(env: Env, gains: ImpedanceGains, task: tasks_lib.Task,
     env: the Env (static).
     gains: ImpedanceGains with a T axis (riccati/converged unused).
     task: one Task (start/target frames); the partner (model (a)) carries the handle from
-      where they grip it at the grasp to `target_pos` plus the grip's offset from `ee`.
+      where they grip it at the grasp to `target_pos` plus the handle's offset from `ee`.
     human: one HumanParams (its grasp/release times are also when the object is lifted and
       set down, `sims.payload`).
     key: PRNG key (sensor noise).
@@ -176,7 +176,8 @@ def rollout(env: Env, gains: ImpedanceGains, task: tasks_lib.Task,
     zeta = jnp.concatenate([ee.x, ee.xd, f_meas])
     u = control.impedance_command(g, zeta)
     trq = control.osc_torque(st.sm, env.osc, st.d, ee, u, f_meas, rot_des,
-                             torque=c.reading.torque, gravity=interaction.gravity_torque(st))
+                             torque=c.reading.torque, gravity=interaction.gravity_torque(st),
+                             hold=1.0 - st.lift)
     f_h, grip = interaction.partner(st, human, t, c.grip, task.target_pos, c.f_b)
     out = interaction.advance(env, st, trq.tau, interaction.handle_wrench(st, f_h),
                               jax.random.fold_in(key_t, sub))
