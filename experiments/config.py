@@ -110,7 +110,12 @@ class RolloutConfig:
   human: str = opt("bell", "partner model: bell (minimum-jerk carrier) | optimal (Eq. 19)",
                    choices=("bell", "optimal"))
   force_noise: float = opt(0.0, "std of the noise on the sensed force, N", lo=0.0)
-  inertia_shaping: bool = opt(True, "add J^T (Lambda [f; 0] - [f; m_f]) so that xdd = u + f (Eq. 16)")
+  inertia_shaping: bool = opt(True, "add J^T (Lambda [f; 0] - [f; m_f]) so that xdd = u + f "
+                              "(Eq. 16)")
+  force_feedback: str = opt("compensated", "the wrist force f of the state, recorded in the "
+                            "demonstrations and fed back: compensated (the partner's force: "
+                            "payload inertia and tare removed) | tared (zeroed at the lift, "
+                            "the object's inertia still in it)", choices=("compensated", "tared"))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -21,6 +21,7 @@ from tpgmm_jax.task_frames import task_frames
 from experiments import data as data_lib
 from experiments import paper_checks
 from experiments.config import Config, ConfigError
+from sims import tasks as tasks_lib
 
 
 def keys(seed: int) -> dict[str, jax.Array]:
@@ -58,30 +59,45 @@ def cost_matrix(r: float, ratio: float, shape, dtype) -> jax.Array:
 
 
 def new_frames(key: jax.Array, origins: np.ndarray, rotations: np.ndarray, n: int,
-               jitter: float, angle: float) -> tuple[np.ndarray, np.ndarray]:
+               jitter: float, angle: float, sm=None) -> tuple[np.ndarray, np.ndarray]:
   """Nominal frames and n randomized ones around them.
 
   The nominal frame j has the demonstrations' mean origin and the first demonstration's
   rotation; a new frame is offset uniformly in [-jitter, jitter] per axis and turned by a
-  uniform yaw in [-angle, angle] about the world's vertical.
+  uniform yaw in [-angle, angle] about the world's vertical. With `sm` (a `sims.SimModel`)
+  only frame sets whose origins the arm can reach are kept (`sims.tasks.reachable`): draws
+  are repeated until n are found.
 
   Args:
     origins: (N, P, 3), rotations: (N, P, 3, 3) of the demonstrations' frames.
 
   Returns:
     origins (1 + n, P, 3) and rotations (1 + n, P, 3, 3); index 0 is the nominal set.
+
+  Raises:
+    ConfigError: fewer than n reachable sets in 20 rounds of draws.
   """
   p = origins.shape[1]
-  k1, k2 = jax.random.split(key)
-  offset = np.asarray(jax.random.uniform(k1, (n, p, 3), minval=-jitter, maxval=jitter))
-  yaw = np.asarray(jax.random.uniform(k2, (n, p), minval=-angle, maxval=angle))
-  c, s = np.cos(yaw), np.sin(yaw)
-  rz = np.zeros((n, p, 3, 3))
-  rz[..., 0, 0], rz[..., 0, 1], rz[..., 1, 0], rz[..., 1, 1], rz[..., 2, 2] = c, -s, s, c, 1.0
   nominal_o, nominal_r = origins.mean(0), rotations[0]
-  o = np.concatenate([nominal_o[None], nominal_o[None] + offset])
-  r = np.concatenate([nominal_r[None], rz @ nominal_r[None]])
-  return o, r
+  kept_o, kept_r = [], []
+  for i in range(20):
+    k1, k2 = jax.random.split(jax.random.fold_in(key, i) if i else key)
+    offset = np.asarray(jax.random.uniform(k1, (n, p, 3), minval=-jitter, maxval=jitter))
+    yaw = np.asarray(jax.random.uniform(k2, (n, p), minval=-angle, maxval=angle))
+    c, s = np.cos(yaw), np.sin(yaw)
+    rz = np.zeros((n, p, 3, 3))
+    rz[..., 0, 0], rz[..., 0, 1], rz[..., 1, 0], rz[..., 1, 1], rz[..., 2, 2] = c, -s, s, c, 1.0
+    o, r = nominal_o[None] + offset, rz @ nominal_r[None]
+    ok = np.all(tasks_lib.reachable(sm, o), axis=-1) if sm is not None else np.ones(n, bool)
+    kept_o.append(o[ok])
+    kept_r.append(r[ok])
+    if sum(len(a) for a in kept_o) >= n:
+      break
+  o, r = np.concatenate(kept_o)[:n], np.concatenate(kept_r)[:n]
+  if len(o) < n:
+    raise ConfigError(f"rollout.frame_jitter: only {len(o)} of {n} new frame sets within the "
+                      f"robot's reach after 20 rounds of draws; reduce the jitter")
+  return np.concatenate([nominal_o[None], o]), np.concatenate([nominal_r[None], r])
 
 
 def _controllers(model, origins, rotations, times, r, dt, cov_floor, *, mode, feedforward,
@@ -194,7 +210,7 @@ def run(config: Config, out_dir, recorder, progress) -> dict:
   d_origins, d_rotations = demos.frame_poses()
   origins, rotations = new_frames(ks["frames"], d_origins, d_rotations,
                                   config.rollout.n_rollouts, config.rollout.frame_jitter,
-                                  config.rollout.angle_jitter)
+                                  config.rollout.angle_jitter, sm=simulate.make_env(config).sm)
   with progress.stage("controllers (GMR, CARE)"):
     times = control_times(demos, config.rollout.control_dt)
     gmm, cov, gains = controllers(config, model, times, origins, rotations)

@@ -59,6 +59,7 @@ def make_env(config: Config) -> sims.Env:
     return sims.make_env(ro.robot, physics_dt=ro.physics_dt, control_dt=ro.control_dt,
                          osc=sims.OSCConfig(shape_inertia=ro.inertia_shaping),
                          noise_std=ro.force_noise, checkpoint=False,
+                         force_feedback=ro.force_feedback,
                          dtype=jnp.dtype(config.experiment.dtype))
   except ValueError as e:
     raise ConfigError(f"rollout: {e}") from None
@@ -70,21 +71,34 @@ def tasks(origins: np.ndarray, rotations: np.ndarray, dtype) -> sims.Task:
   return sims.Task(f(origins[:, 0]), f(rotations[:, 0]), f(origins[:, 1]), f(rotations[:, 1]))
 
 
-def humans(config: Config, key: jax.Array, n_new: int, duration: float, dtype):
-  """Partners: n_new sampled ones, then the nominal one unpushed and pushed per axis."""
+def humans(config: Config, key: jax.Array, n_new: int, duration: float, dtype, heights=None,
+           reach: float = 1.0):
+  """Partners: n_new sampled ones, then the nominal one unpushed and pushed per axis.
+
+  The sampled partners follow the learned reference as the demonstrations' partners
+  followed the teacher (`sims.human.partners_following`): their plan's peak height is the
+  reference's own (`heights`, (n_new + 1,) m, index 0 the nominal frames'; default
+  `sims.make_human`'s) give or take 1 % of the reach, with the demonstrations' timing lag.
+  """
   pt = config.perturbation
   optimal = 1.0 if config.rollout.human == "optimal" else 0.0
-  sampled = sims.sample_humans(key, n_new, duration, optimal=optimal, dtype=dtype)
+  base = sims.make_human(duration, dtype=dtype)
+  if heights is None:
+    heights = np.full(n_new + 1, float(base.peak_height))
+  sampled = sims.human.partners_following(
+      key, jnp.full(n_new, base.path_start), jnp.full(n_new, base.path_end),
+      jnp.asarray(heights[1:], dtype), duration, reach=reach, optimal=optimal, dtype=dtype)
   zero = lambda a, shape: jnp.zeros((n_new,) + shape, dtype)  # noqa: E731
   sampled = sampled._replace(pulse_start=zero(0, (1,)), pulse_end=zero(0, (1,)),
                              pulse_force=zero(0, (1, 3)))
   centre, half = pt.time * duration, 0.5 * pt.width
   axes = pt.axes if pt.enabled else ()
-  nominal = [sims.make_human(duration, optimal=optimal, dtype=dtype,
+  h0 = float(heights[0])
+  nominal = [sims.make_human(duration, optimal=optimal, dtype=dtype, peak_height=h0,
                              pulses=[(centre - half, centre + half, (0.0, 0.0, 0.0))])]
   for a in axes:
     force = tuple(pt.magnitude if i == a - 1 else 0.0 for i in range(3))
-    nominal.append(sims.make_human(duration, optimal=optimal, dtype=dtype,
+    nominal.append(sims.make_human(duration, optimal=optimal, dtype=dtype, peak_height=h0,
                                    pulses=[(centre - half, centre + half, force)]))
   stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *nominal)
   return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), sampled, stacked), axes
@@ -102,7 +116,9 @@ def run(config: Config, demos, origins, rotations, times, gains, key, progress) 
   dtype = jnp.dtype(config.experiment.dtype)
   n_new = len(origins) - 1
   duration = float(times[-1])
-  human, axes = humans(config, key, n_new, duration, dtype)
+  heights = sims.human.reference_height(np.asarray(gains.reference), origins[:, 0],
+                                       origins[:, 1])
+  human, axes = humans(config, key, n_new, duration, dtype, heights, env.sm.reach)
   # Lanes: the B new frames, then the nominal frames once per nominal partner.
   lane = np.concatenate([np.arange(1, n_new + 1), np.zeros(1 + len(axes), int)])
   task = tasks(origins[lane], rotations[lane], dtype)

@@ -298,7 +298,8 @@ def prepare(config: Config, demos: data_lib.Demos):
   times = reproduce.control_times(demos, ro.control_dt)
   d_origins, d_rotations = demos.frame_poses()
   origins, rotations = reproduce.new_frames(_key(config, "frames"), d_origins, d_rotations,
-                                            sw.n_rollouts, ro.frame_jitter, ro.angle_jitter)
+                                            sw.n_rollouts, ro.frame_jitter, ro.angle_jitter,
+                                            sm=simulate.make_env(config).sm)
   origins, rotations = origins[1:], rotations[1:]  # randomized frames only
   k_h, k_noise = jax.random.split(_key(config, "rollouts"))
   humans = sims.sample_humans(k_h, sw.n_rollouts, float(times[-1]),

@@ -164,7 +164,7 @@ def prepare(config: Config, demos: data_lib.Demos):
   d_origins, d_rotations = demos.frame_poses()
   origins, rotations = reproduce.new_frames(reproduce.keys(config.experiment.seed)["frames"],
                                             d_origins, d_rotations, n, ro.frame_jitter,
-                                            ro.angle_jitter)
+                                            ro.angle_jitter, sm=simulate.make_env(config).sm)
   origins, rotations = jnp.asarray(origins[1:], dtype), jnp.asarray(rotations[1:], dtype)
   k_h, k_noise = jax.random.split(reproduce.keys(config.experiment.seed)["rollouts"])
   humans = sims.sample_humans(k_h, n, float(times[-1]),

@@ -128,7 +128,7 @@ def _demo(env: Env, task, tp: TeacherParams, hp: human_lib.HumanParams, key, *, 
     ok_new = ok & out.good
     d_new = interaction.freeze(ok_new, out.d, d)
     sample = jnp.concatenate([t[None], ee.x, ee.xd, f_meas])
-    f_new = jnp.where(ok_new, out.reading.force, f_meas)
+    f_new = jnp.where(ok_new, env.wrist_force(out.reading), f_meas)
     return physics.like((d_new, f_new, grip, ok_new), carry), (sample, p)
 
   def record(carry, i):
@@ -196,12 +196,8 @@ def generate_demos(env: Env, key: jax.Array, n_demos: int = 5, *, n_samples: int
   tp = TeacherParams(0.22 * duration + jit(kt[0]), 0.30 * duration + jit(kt[1]),
                      0.70 * duration + jit(kt[2]), 0.85 * duration + jit(kt[3]),
                      0.98 * duration + jit(kt[4]), heights)
-  kp = jax.random.split(k_p, 3)
-  lag = u(kp[0], partner_lag[0], partner_lag[1]) * duration
-  humans = human_lib.sample_humans(kp[1], n_demos, duration, dtype=dtype)
-  humans = humans._replace(
-      path_start=tp.carry_start + lag, path_end=tp.carry_end + lag,
-      peak_height=heights + 0.01 * sm.reach * jax.random.normal(kp[2], (n_demos,), dtype))
+  humans = human_lib.partners_following(k_p, tp.carry_start, tp.carry_end, heights, duration,
+                                        reach=sm.reach, lag=partner_lag, dtype=dtype)
   run = lambda task, tp_i, hp, k: _demo(
       env, task, tp_i, hp, k, n_samples=n_samples, rec_sub=rec_sub,
       o_app=jnp.asarray(o_app, dtype), o_ret=jnp.asarray(o_ret, dtype), k_t=teacher_stiffness,

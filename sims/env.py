@@ -14,7 +14,7 @@ from sims.control import OSCConfig
 @functools.partial(
     jax.tree_util.register_dataclass, data_fields=["sm"],
     meta_fields=["osc", "n_sub", "control_dt", "noise_std", "checkpoint", "vel_limit",
-                 "ik_iters", "ik_tol"])
+                 "ik_iters", "ik_tol", "force_feedback"])
 @dataclasses.dataclass(frozen=True)
 class Env:
   """Static description of the simulated cooperative transport.
@@ -30,6 +30,10 @@ class Env:
     ik_iters: iterations of the initial-pose IK.
     ik_tol: m + rad, the largest initial-pose IK residual of a valid rollout (larger:
       flagged `ik_ok = False` and left out of the statistics).
+    force_feedback: which wrist force is the f of the state, for the demonstrations'
+      record and the controller alike: "compensated" (payload-compensated, the partner's
+      force; `sims.sensing`) or "tared" (zeroed at the lift only, the object's inertia in it:
+      the plant is then not Eq. (16); kept to measure what the compensation does).
   """
 
   sm: model_lib.SimModel
@@ -41,6 +45,11 @@ class Env:
   vel_limit: float
   ik_iters: int
   ik_tol: float = 5e-3
+  force_feedback: str = "compensated"
+
+  def wrist_force(self, reading) -> jax.Array:
+    """(3,) the f of the state from a `sensing.WristReading` (see `force_feedback`)."""
+    return reading.force if self.force_feedback == "compensated" else reading.tared_force
 
   @property
   def physics_dt(self) -> float:
@@ -50,7 +59,8 @@ class Env:
 def make_env(model_name: str = "arm3", *, physics_dt: float | None = None,
              control_dt: float = 0.04, osc: OSCConfig | None = None, noise_std: float = 0.0,
              checkpoint: bool = True, vel_limit: float = 50.0, ik_iters: int = 60,
-             ik_tol: float = 5e-3, dtype=jnp.float32) -> Env:
+             ik_tol: float = 5e-3, force_feedback: str = "compensated",
+             dtype=jnp.float32) -> Env:
   """Builds an Env.
 
   Args:
@@ -61,6 +71,7 @@ def make_env(model_name: str = "arm3", *, physics_dt: float | None = None,
     noise_std: N, wrist force noise.
     checkpoint: `jax.checkpoint` the per-control-step body (long horizons under grad).
     ik_tol: m + rad, see `Env.ik_tol`.
+    force_feedback: "compensated" (default) or "tared", see `Env.force_feedback`.
     dtype: float dtype of the model and state (jnp.float32 or jnp.float64).
 
   Raises:
@@ -83,10 +94,13 @@ def make_env(model_name: str = "arm3", *, physics_dt: float | None = None,
         f"got {control_dt}")
   if not (noise_std >= 0 and math.isfinite(noise_std)):
     raise ValueError(f"noise_std: expected >= 0, got {noise_std}")
+  if force_feedback not in ("compensated", "tared"):
+    raise ValueError(f"force_feedback: expected 'compensated' or 'tared', got {force_feedback!r}")
   if not (math.isfinite(ik_tol) and ik_tol > 0):
     raise ValueError(f"ik_tol: expected a positive residual, got {ik_tol}")
   if not vel_limit > 0:
     raise ValueError(f"vel_limit: expected > 0, got {vel_limit}")
   return Env(sm=sm, osc=osc or OSCConfig(), n_sub=n_sub, control_dt=n_sub * sm.physics_dt,
              noise_std=float(noise_std), checkpoint=bool(checkpoint),
-             vel_limit=float(vel_limit), ik_iters=int(ik_iters), ik_tol=float(ik_tol))
+             vel_limit=float(vel_limit), ik_iters=int(ik_iters), ik_tol=float(ik_tol),
+             force_feedback=force_feedback)

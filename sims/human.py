@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from tpgmm_jax import _validate
 
@@ -82,6 +83,45 @@ def sample_humans(key: jax.Array, n: int, duration: float, *, height=(0.08, 0.16
   return out._replace(
       peak_height=jax.random.uniform(k1, (n,), dtype, height[0], height[1]),
       path_start=out.path_start + jitter(k2), path_end=out.path_end + jitter(k3))
+
+
+def partners_following(key: jax.Array, carry_start, carry_end, heights, duration: float, *,
+                       reach: float, lag=(-0.01, 0.04), height_noise: float = 0.01,
+                       **kwargs) -> HumanParams:
+  """B partners who carry along with a given plan, as the demonstrations' partners do.
+
+  Each partner's own plan follows the leader's carry (`carry_start`, `carry_end`, s; peak
+  `heights`, m) with a timing lag uniform in `lag` (fraction of the duration, the same
+  for start and end) and a peak height off by `height_noise * reach` (m, Gaussian std):
+  the partners of the simulated demonstrations follow the teacher so (`sims.demos`), and
+  in a reproduction they follow the learned reference (`reference_height`). Other fields
+  as `sample_humans(key, B, duration, **kwargs)`.
+  """
+  heights = jnp.asarray(heights)
+  n = heights.shape[0]
+  base = sample_humans(key, n, duration, **kwargs)
+  dtype = base.grasp_time.dtype
+  k_lag, k_h = jax.random.split(jax.random.fold_in(key, 1))
+  shift = duration * jax.random.uniform(k_lag, (n,), dtype, lag[0], lag[1])
+  noise = height_noise * reach * jax.random.normal(k_h, (n,), dtype)
+  return base._replace(path_start=jnp.asarray(carry_start, dtype) + shift,
+                       path_end=jnp.asarray(carry_end, dtype) + shift,
+                       peak_height=jnp.asarray(heights, dtype) + noise)
+
+
+def reference_height(reference, start_pos, target_pos):
+  """(B,) m: the peak height of paths (B, T, >= 3) above the straight line start -> target.
+
+  Measured at the same progress along the line (the projection on it), over the part of
+  the path between the two; numpy (host side).
+  """
+  x = np.asarray(reference, np.float64)[..., :3]
+  xs, xt = np.asarray(start_pos, np.float64), np.asarray(target_pos, np.float64)
+  d = xt - xs
+  s = np.einsum("btk,bk->bt", x - xs[:, None], d) / np.sum(d * d, axis=-1)[:, None]
+  line_z = xs[:, None, 2] + s * d[:, None, 2]
+  inside = (s > 0.0) & (s < 1.0)
+  return np.max(np.where(inside, x[..., 2] - line_z, 0.0), axis=-1)
 
 
 def check_human(human: HumanParams) -> None:

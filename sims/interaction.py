@@ -97,7 +97,9 @@ def advance(env: Env, state: StepState, tau: jax.Array, xfrc: jax.Array,
   """Physics, the wrist reading (with `env.noise_std` on the compensated force) and the check."""
   d_new, reading = physics.advance(state.sm, state.d, tau, xfrc, state.support)
   if env.noise_std > 0:
-    reading = reading._replace(force=sensing.add_noise(reading.force, key, env.noise_std))
+    reading = reading._replace(force=sensing.add_noise(reading.force, key, env.noise_std),
+                               tared_force=sensing.add_noise(reading.tared_force, key,
+                                                             env.noise_std))
   good = (jnp.all(jnp.isfinite(d_new.qpos)) & jnp.all(jnp.isfinite(d_new.qvel))
           & jnp.all(jnp.isfinite(reading.force)) & jnp.all(jnp.isfinite(reading.torque))
           & (jnp.max(jnp.abs(d_new.qvel)) < env.vel_limit))

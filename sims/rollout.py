@@ -172,7 +172,7 @@ def rollout(env: Env, gains: ImpedanceGains, task: tasks_lib.Task,
     t = t0 + sub * dt
     st = interaction.sense(env, human, t, c.d)
     ee = st.ee
-    f_meas = c.reading.force
+    f_meas = env.wrist_force(c.reading)
     zeta = jnp.concatenate([ee.x, ee.xd, f_meas])
     u = control.impedance_command(g, zeta)
     trq = control.osc_torque(st.sm, env.osc, st.d, ee, u, f_meas, rot_des,
@@ -213,7 +213,7 @@ def rollout(env: Env, gains: ImpedanceGains, task: tasks_lib.Task,
           zeros3)
   grip0 = (d0.site_xpos[sm.handle_site], d0.site_xpos[sm.handle_site] - d0.site_xpos[sm.ee_site])
   zero = jnp.zeros((), dtype)
-  carry0 = Carry(d0, sensing.WristReading(zeros3, zeros3, zeros3, zeros3), zeros3, grip0,
+  carry0 = Carry(d0, sensing.WristReading(zeros3, zeros3, zeros3, zeros3, zeros3), zeros3, grip0,
                  jnp.asarray(True), Sums(zero, zero, zero, zero), rec0)
   xs = (gains, jnp.arange(n_steps), jax.random.split(key, n_steps))
   last, rec = jax.lax.scan(control_step, carry0, xs)

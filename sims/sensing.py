@@ -43,12 +43,16 @@ class WristReading(NamedTuple):
   Attributes:
     raw_force: (3,) N, the force the object exerts on the arm (untared).
     raw_torque: (3,) N m, its moment about `ee`.
+    tared_force: (3,) N, the raw force less the static load it was zeroed to at the lift
+      (the lifted weight less the partner's share): `f_h - m a_c`, the object's inertia
+      still in it (no payload compensation; `Env.force_feedback = "tared"`).
     force: (3,) N, payload-compensated: the partner's force beyond their share (f of Eq. 1).
     torque: (3,) N m, the compensated moment about `ee`.
   """
 
   raw_force: jax.Array
   raw_torque: jax.Array
+  tared_force: jax.Array
   force: jax.Array
   torque: jax.Array
 
@@ -83,7 +87,8 @@ def wrist_reading(sm: SimModel, d: mjx.Data, support: jax.Array) -> WristReading
   tare = jnp.concatenate([jnp.cross(p_h - c, support), support])
   raw_f, raw_t = _about(raw, c, p_ee)
   comp_f, comp_t = _about(raw + body - tare, c, p_ee)
-  return WristReading(raw_f, raw_t, comp_f, comp_t)
+  static = sm.mx.body_mass[obj] * sm.mx.opt.gravity + support  # the lifted load at rest
+  return WristReading(raw_f, raw_t, raw_f - static, comp_f, comp_t)
 
 
 def add_noise(f: jax.Array, key: jax.Array, std: float) -> jax.Array:

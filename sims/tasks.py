@@ -69,8 +69,18 @@ def sample_tasks(key: jax.Array, n: int, sm: SimModel, *, distance: float = 0.35
   return Task(start, rot_z(angles(k3)), target, rot_z(angles(k4)))
 
 
-def check_task(sm: SimModel, task: Task, *, extra_points=(), margin: float = 0.95,
-               inner: float = 0.15) -> None:
+REACH_MARGIN, REACH_INNER = 0.95, 0.15
+
+
+def reachable(sm: SimModel, points, *, margin: float = REACH_MARGIN,
+              inner: float = REACH_INNER) -> np.ndarray:
+  """(...,) bool: points (..., 3) within the reachable shell of `check_task` (numpy)."""
+  r = np.linalg.norm(np.asarray(points, np.float64) - np.asarray(sm.shoulder), axis=-1)
+  return (r <= margin * sm.reach) & (r >= inner * sm.reach)
+
+
+def check_task(sm: SimModel, task: Task, *, extra_points=(), margin: float = REACH_MARGIN,
+               inner: float = REACH_INNER) -> None:
   """Conservative workspace check, before tracing: every point within the reachable shell.
 
   A point p is accepted when `inner * reach <= |p - shoulder| <= margin * reach` (reach: the

@@ -186,3 +186,14 @@ def test_bad_input_raises_before_tracing():
     care.solve_care(np.full_like(a, np.nan), b, q, r)
   with pytest.raises(ValueError, match="max_iter"):
     care.solve_care(a, b, q, r, max_iter=0)
+
+
+def test_unstabilizable_system_is_flagged_and_nan():
+  """An unstable mode that B cannot reach: `converged` False, and `solve_care` (no flag)
+  returns NaN rather than a matrix that could pass for a solution."""
+  a = np.array([[1.0, 0.0], [0.0, -1.0]])
+  b = np.array([[0.0], [1.0]])
+  q, r = np.eye(2), np.eye(1)
+  res = care.solve_care_result(a, b, q, r)
+  assert not bool(res.converged)
+  assert np.all(np.isnan(np.asarray(care.solve_care(a, b, q, r))))

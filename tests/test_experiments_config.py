@@ -38,7 +38,8 @@ def test_shipped_configs_load_and_round_trip(name):
 
 def test_paper_config_is_the_papers_experiment():
   config, _ = config_lib.load("paper")
-  assert config.demos.n_demos == 5 and config.model.n_components == 7
+  # K = 10, not the paper's 7: see the README ("K"); 7 is `--set model.n_components=7`
+  assert config.demos.n_demos == 5 and config.model.n_components == 10
   assert config.control.r == 0.01 and config.control.ratio == 1.0
   assert config.control.shape == (1.0, 1.0, 1.0) and config.perturbation.enabled
 

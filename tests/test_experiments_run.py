@@ -131,7 +131,7 @@ def test_module_entry_point_reports_config_errors_in_one_line(tmp_path):
   assert lines == ["tpgmm-experiments: error: model.n_components: expected a value >= 1, got -1"]
 
 
-def test_gain_limits_flags_explicit_step_and_force_loop():
+def test_gain_limits_flags_explicit_step_and_force_gain():
   """`reproduce.gain_limits` against hand-computed eigenvalues and spectral norms."""
   from experiments import reproduce
   from tpgmm_jax import ImpedanceGains
@@ -146,10 +146,10 @@ def test_gain_limits_flags_explicit_step_and_force_loop():
                      force_gain=force, feedforward=np.zeros((1, 2, 3)),
                      human_gain=np.zeros((1, 2, 3, 9)), human_feedforward=np.zeros((1, 2, 3)),
                      riccati=np.zeros((1, 2, 9, 9)), converged=np.ones((1, 2), bool))
-  out = reproduce.gain_limits(g, 0.002, object_mass=0.5)
+  out = reproduce.gain_limits(g, 0.002)
   np.testing.assert_allclose(out["max_damping_dt"], 1.2, rtol=1e-12)
   assert out["steps_damping_dt_over_1"] == 1
   np.testing.assert_allclose(out["max_stiffness"], 5.0, rtol=1e-12)
   np.testing.assert_allclose(out["max_force_gain"], 3.0, rtol=1e-12)
-  np.testing.assert_allclose(out["max_force_loop"], 1.5, rtol=1e-12)
-  assert out["steps_force_loop_over_1"] == 1
+  # sym([[0, 3, 0], [0, 0, 0], [0, 0, .5]]) has eigenvalues +-1.5 and 0.5
+  np.testing.assert_allclose(out["max_force_gain_sym"], 1.5, rtol=1e-12)

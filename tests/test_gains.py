@@ -14,7 +14,10 @@ from tpgmm_jax import gains
 from tpgmm_jax.system import discretize, force_augmented_system
 
 T, DT = 40, 0.025
-_gains = jax.jit(gains.impedance_gains, static_argnames=("mode", "feedforward", "substeps"))
+# The paper's Eq. (18) on the whole covariance ("full" coupling), checked against scipy;
+# the default "passive" coupling has tests of its own below.
+_gains = jax.jit(functools.partial(gains.impedance_gains, coupling="full"),
+                 static_argnames=("mode", "feedforward", "substeps"))
 
 
 def _call(ref, cov, r, mode="infinite", rate=None, cov_reg=1e-12):
@@ -207,7 +210,7 @@ def test_vmap_over_trajectories_and_r_and_float32():
   refs = rng.normal(size=(2, T, 9))
   covs = np.stack([np.stack([1e-3 * _spd(rng, 9, 1e3) for _ in range(T)]) for _ in range(2)])
   rs = np.stack([gains.r_from_log_diag(rng.normal(size=6) + np.log(0.01)) for _ in range(2)])
-  f = jax.jit(jax.vmap(functools.partial(gains.impedance_gains, dt=DT)))
+  f = jax.jit(jax.vmap(functools.partial(gains.impedance_gains, dt=DT, coupling="full")))
   batch = f(refs, covs, rs)
   for i in range(2):
     one = _call(refs[i], covs[i], rs[i], rate=np.gradient(refs[i], DT, axis=0))
@@ -229,7 +232,8 @@ def test_vmap_over_trajectories_and_r_and_float32():
   # Not TF32: every matmul is Precision.HIGHEST; emulating TF32 in them gave 4e-4 and CARE
   # steps that did not converge, which the `converged` assert above catches.
   f64_reg32 = jax.jit(jax.vmap(functools.partial(
-      gains.impedance_gains, dt=DT, cov_reg=gains.default_cov_reg(jnp.float32))))
+      gains.impedance_gains, dt=DT, cov_reg=gains.default_cov_reg(jnp.float32),
+      coupling="full")))
   ref32 = f64_reg32(refs, covs, rs)
   rel = np.abs(np.asarray(b32.stiffness, np.float64) - ref32.stiffness) / np.max(
       np.abs(ref32.stiffness))
@@ -350,7 +354,8 @@ def test_cov_floor_bounds_gains_of_a_degenerate_covariance():
   cov[1] = cov[1] + np.diag(np.repeat([1e-2, 1e-8, 4.0], 3))  # position/force spread, not xd
   r = 0.01 * np.eye(6)
   ref = np.zeros((t, 9))
-  fn = jax.jit(gains.impedance_gains, static_argnames=("mode", "feedforward"))
+  fn = jax.jit(functools.partial(gains.impedance_gains, coupling="full"),
+               static_argnames=("mode", "feedforward"))
   raw = fn(ref, cov, r, dt=DT, reference_rate=ref, cov_reg=0.0)
   out = fn(ref, cov, r, dt=DT, reference_rate=ref, cov_reg=0.0, cov_floor=floor)
   assert bool(jnp.all(out.converged))
@@ -366,3 +371,75 @@ def test_cov_floor_bounds_gains_of_a_degenerate_covariance():
     assert kv <= 1.0001 * np.abs(np.linalg.eigvals(
         np.linalg.solve(r, b.T @ s_bound)[:3, 3:6])).max()
     assert kv_raw > 10 * kv
+
+
+def _correlated_cov(rng, n=9, rho=0.85):
+  """An SPD covariance whose force block is strongly correlated with the kinematics (as the
+  GMR gives from a few demonstrations): f = rho-weighted copies of x and xd plus noise."""
+  base = _spd(rng, n, 10.0) * 1e-3
+  mix = np.eye(n)
+  mix[6:, 0:3] = rho * 30.0 * rng.normal(size=(3, 3))
+  mix[6:, 3:6] = rho * 10.0 * rng.normal(size=(3, 3))
+  return mix @ base @ mix.T
+
+
+def test_passive_coupling_is_scipy_on_the_decoupled_cost_and_bounds_kf():
+  """"passive": the gains are scipy's CARE for Q = inverse of the covariance without its
+  (x, xd)-f blocks, with sym(K^F) scaled to <= force_gain_bound where it exceeds it; the
+  paper's full coupling on the same covariances gives K^F well above 1."""
+  rng = np.random.default_rng(11)
+  a, b = _paper()
+  t = 6
+  cov = np.stack([_correlated_cov(rng) for _ in range(t)])
+  r = 0.01 * np.eye(6)
+  ref = np.zeros((t, 9))
+  fn = jax.jit(gains.impedance_gains, static_argnames=("coupling", "force_gain_bound"))
+  out = fn(ref, cov, r, dt=DT, reference_rate=ref, cov_reg=0.0)
+  full = fn(ref, cov, r, dt=DT, reference_rate=ref, cov_reg=0.0, coupling="full")
+  assert bool(jnp.all(out.converged)) and bool(jnp.all(full.converged))
+  sym_max = lambda k: np.linalg.eigvalsh(0.5 * (k + np.swapaxes(k, -1, -2)))[..., -1]  # noqa
+  assert np.all(sym_max(np.asarray(out.force_gain)) <= 1.0 + 1e-9)
+  assert np.max(sym_max(np.asarray(full.force_gain))) > 1.5
+  for i in range(t):
+    c = cov[i].copy()
+    c[:6, 6:] = c[6:, :6] = 0.0
+    s_ref = sl.solve_continuous_are(a, b, np.linalg.inv(c), r)
+    k_ref = np.linalg.solve(r, b.T @ s_ref)[:3]
+    np.testing.assert_allclose(out.stiffness[i], k_ref[:, :3], rtol=1e-7,
+                               atol=1e-9 * np.abs(k_ref).max())
+    np.testing.assert_allclose(out.damping[i], k_ref[:, 3:6], rtol=1e-7,
+                               atol=1e-9 * np.abs(k_ref).max())
+    kf = k_ref[:, 6:]
+    scale = 1.0 / max(1.0, sym_max(kf))
+    np.testing.assert_allclose(out.force_gain[i], scale * kf, rtol=1e-7, atol=1e-10)
+
+
+def test_decoupled_force_gain_has_eigenvalues_in_the_unit_interval():
+  """Without the cross terms K^F's eigenvalues lie in (0, 1) (random costs, scipy): the
+  robot may cancel the partner's push, never reverse it; the bound only trims the few
+  percent by which a non-symmetric K^F's symmetric part can exceed 1."""
+  rng = np.random.default_rng(12)
+  a, b = _paper()
+  worst = 0.0
+  for _ in range(200):
+    m = rng.normal(size=(9, 9)) * np.exp(rng.uniform(-3, 3, 9))[:, None]
+    c = m @ m.T + 1e-3 * np.eye(9)
+    c[:6, 6:] = c[6:, :6] = 0.0
+    rr = np.diag(np.repeat(10 ** rng.uniform(-3, 1, 2), 3))
+    q = np.linalg.inv(c)
+    s_ref = sl.solve_continuous_are(a, b, 0.5 * (q + q.T), rr)
+    ev = np.linalg.eigvals(np.linalg.solve(rr, b.T @ s_ref)[:3, 6:])
+    assert np.all(ev.real > 0)
+    worst = max(worst, float(np.abs(ev).max()))
+  assert worst < 1.0
+
+
+def test_all_zero_covariance_is_rejected():
+  r = 0.01 * np.eye(6)
+  cov = np.tile(np.eye(9), (3, 1, 1))
+  cov[1] = 0.0
+  with pytest.raises(ValueError, match="all-zero"):
+    gains.impedance_gains(np.zeros((3, 9)), cov, r, dt=DT)
+  with pytest.raises(ValueError, match="coupling"):
+    gains.impedance_gains(np.zeros((3, 9)), np.tile(np.eye(9), (3, 1, 1)), r, dt=DT,
+                          coupling="none")

@@ -26,7 +26,11 @@ def rollout_batch(env, gains, tasks, humans, keys):
 
 @functools.lru_cache(maxsize=None)
 def arm3_env():
-  return sims.make_env("arm3", control_dt=CONTROL_DT, noise_std=0.2, dtype=jnp.float64)
+  """arm3 with sensor noise; inertia shaping off, so that the rollout tests' hand-set gains
+  see the arm's own dynamics (shaping feeds the noisy reading forward; it is tested on the
+  WAM in test_sims_payload)."""
+  return sims.make_env("arm3", control_dt=CONTROL_DT, noise_std=0.2, dtype=jnp.float64,
+                       osc=sims.OSCConfig(shape_inertia=False))
 
 
 def pd_gains(ref, kp, kd, ff=None) -> ImpedanceGains:

@@ -13,7 +13,8 @@ N_STEPS = 40
 
 
 def _make_runner(sm):
-  """jit: (q0, qd0, taus (N, nv), handle force (3,)) -> qpos (N, nv), qvel, wrist f (N, 3)."""
+  """jit: (q0, qd0, taus (N, nv), handle force (3,)) -> qpos (N, nv), qvel, the tared wrist
+  force (N, 3) (`sims.sensing`; its payload compensation is tested in test_sims_payload)."""
 
   def run(q0, qd0, taus, force):
     def body(d, tau):
@@ -21,8 +22,9 @@ def _make_runner(sm):
       p = d.site_xpos[sm.handle_site]
       xfrc = jnp.zeros((sm.mx.nbody, 6), q0.dtype).at[sm.object_body].set(
           physics.point_wrench(d, sm.object_body, p, force))
-      d, f = physics.advance(sm, d, tau, xfrc)
-      return d, (d.qpos, d.qvel, f)
+      d, reading = physics.advance(sm, d, tau, xfrc)
+      # the object fully loaded, no partner share: tared = raw - m g (inertia included)
+      return d, (d.qpos, d.qvel, reading.tared_force)
     _, out = jax.lax.scan(body, model.make_data(sm, q0, qd0), taus)
     return out
 
