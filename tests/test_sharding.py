@@ -112,6 +112,7 @@ def worker_results():
                       f" --xla_force_host_platform_device_count={WORKER_DEVICES}").strip()
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [env.get("PYTHONPATH")] if p])
+  env["JAX_PLATFORMS"] = "cpu"  # the emulated devices are CPU ones, also on a GPU machine
   proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--worker"], env=env,
                         capture_output=True, text=True, timeout=600, cwd=root)
   assert proc.returncode == 0, proc.stderr[-3000:]
