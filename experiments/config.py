@@ -84,7 +84,8 @@ class ControlConfig:
   cov_floor: tuple[float, ...] = opt((1e-4, 1e-3, 0.25), "variances added to the GMR "
                                      "covariance's diagonal before Q = Sigma^-1 (Eq. 18): "
                                      "[position m^2, velocity (m/s)^2, force N^2], the "
-                                     "sensors' resolution (1 cm, 3 cm/s, 0.5 N); 0 disables",
+                                     "sensors' resolution (1 cm, 3 cm/s, 0.5 N); a bandwidth "
+                                     "limit, K^V ~ sqrt(1 / (floor_v r)) (README); 0 disables",
                                      lo=0.0, min_len=3)
   coupling: str = opt("passive", "force-motion coupling of the gains: passive (the (x, xd)-f "
                       "cross-covariance dropped before Q, sym(K^F) <= force_gain_bound) | "
