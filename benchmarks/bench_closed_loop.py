@@ -41,6 +41,7 @@ ROWS = {
     "no inertia shaping": ("rollout.inertia_shaping=false",),
     "tared force (no payload compensation)": ("rollout.force_feedback=tared",),
     "K = 7 (the paper's)": ("model.n_components=7",),
+    "k-means EM init (the paper's)": ("model.init=kmeans",),
 }
 
 

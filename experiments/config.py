@@ -67,6 +67,9 @@ class ModelConfig:
                    "(units of the data squared)", lo=0.0)
   tol: float = opt(1e-6, "EM stops when the mean per-datapoint log-likelihood gains less", lo=0.0)
   max_iter: int = opt(100, "maximum EM iterations", lo=1)
+  init: str = opt("time_slices", "EM initialization: time_slices (K equal bins of time) | "
+                  "kmeans (k-means in the frames, the paper's; see README)",
+                  choices=("time_slices", "kmeans"))
 
 
 @dataclasses.dataclass(frozen=True)

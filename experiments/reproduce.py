@@ -2,7 +2,7 @@
 
 Stages (each timed, then logged after it ran):
   1. demonstrations: from the simulated teacher or an .npz (`experiments.data`);
-  2. learning (Section IV): `to_frames` -> `init_kmeans` -> `fit` (EM), BIC;
+  2. learning (Section IV): `to_frames` -> `init_model` -> `fit` (EM), BIC;
   3. controllers (Sections IV-V), for B new start/target frames plus the nominal ones:
      `task_frames` -> `product` (Eqs. 6-8) -> `gmr_trajectory` (Eqs. 10-15) ->
      `impedance_gains` (Eqs. 18-22), in one compiled, vmapped program;
@@ -31,9 +31,21 @@ def keys(seed: int) -> dict[str, jax.Array]:
   return {n: jax.random.fold_in(root, i) for i, n in enumerate(names)}
 
 
-def _learn(key, X, reg, tol, *, n_components, max_iter):
-  init = tg.init_kmeans(key, X, n_components, reg=reg)
-  model, info = tg.fit(X, init, reg=reg, tol=tol, max_iter=max_iter)
+def init_model(key, X, n_components: int, *, reg, method: str, n_active=None) -> tg.TPGMM:
+  """The EM's initial TP-GMM (`model.init`): K equal time bins, or k-means in the frames.
+
+  Time bins are the default: for a time-driven reproduction (GMR on t) EM from k-means
+  settled, for some seeds, on components that mix phases of the task in time, and the
+  reference missed the target by up to 13 cm at the release (README, "EM initialization").
+  """
+  if method == "time_slices":
+    return tg.init_time_slices(X, n_components, reg=reg, n_active=n_active)
+  return tg.init_kmeans(key, X, n_components, reg=reg, n_active=n_active)
+
+
+def _learn(key, X, reg, tol, *, n_components, max_iter, init):
+  model, info = tg.fit(X, init_model(key, X, n_components, reg=reg, method=init), reg=reg,
+                       tol=tol, max_iter=max_iter)
   return model, info, tg.bic(model, X)
 
 
@@ -46,9 +58,9 @@ def learn(config: Config, demos: data_lib.Demos, key: jax.Array):
     raise ConfigError(f"model.n_components: expected K <= N T = {n * t} datapoints, got {k}")
   X = tg.to_frames(*(jnp.asarray(a, dtype) for a in (demos.data, demos.A, demos.b)))
   learn_fn = experiments.jit(_learn, fast_compile=config.experiment.fast_compile,
-                             static_argnames=("n_components", "max_iter"))
+                             static_argnames=("n_components", "max_iter", "init"))
   model, info, bic = learn_fn(key, X, config.model.reg, config.model.tol, n_components=k,
-                              max_iter=config.model.max_iter)
+                              max_iter=config.model.max_iter, init=config.model.init)
   return X, model, info, bic
 
 

@@ -93,11 +93,13 @@ def make_grid(config: Config) -> Grid:
               shape=np.array([p[3] for p in points], np.float64), cost=cost)
 
 
-def fit_all(key, X, k_values, *, k_max: int, reg, tol, max_iter: int):
+def fit_all(key, X, k_values, *, k_max: int, reg, tol, max_iter: int,
+            init: str = "time_slices"):
   """TP-GMMs for every K in one program: static K_max, traced active count (vmapped).
 
   Args:
     key: PRNG key of the k-means init (the same for every K). X: (N, T, P, D).
+    init: `model.init`, see `reproduce.init_model`.
     k_values: (nK,) int active counts, each in [1, k_max].
 
   Returns:
@@ -105,8 +107,8 @@ def fit_all(key, X, k_values, *, k_max: int, reg, tol, max_iter: int):
     info: FitInfo with a leading nK axis; bic: (nK,).
   """
   def one(k):
-    init = tg.init_kmeans(key, X, k_max, reg=reg, n_active=k)
-    model, info = tg.fit(X, init, reg=reg, tol=tol, max_iter=max_iter)
+    model0 = reproduce.init_model(key, X, k_max, reg=reg, method=init, n_active=k)
+    model, info = tg.fit(X, model0, reg=reg, tol=tol, max_iter=max_iter)
     return model, info, tg.bic(model, X)
   return jax.vmap(one)(k_values)
 
@@ -186,7 +188,7 @@ def compiler_options(fast_compile: bool):
 
 
 def make_program(ev: Evaluator, *, n_devices: int, chunk_size: int | None, k_max: int,
-                 max_iter: int, fast_compile: bool = False):
+                 max_iter: int, fast_compile: bool = False, init: str = "time_slices"):
   """The sweep as one jitted function.
 
   `program(key, X, reg, tol, k_values, k_index, cost, origins, rotations, humans, keys)`:
@@ -207,7 +209,7 @@ def make_program(ev: Evaluator, *, n_devices: int, chunk_size: int | None, k_max
   @functools.partial(jax.jit, compiler_options=compiler_options(fast_compile))
   def program(key, X, reg, tol, k_values, k_index, cost, origins, rotations, humans, keys):
     TRACES["program"] += 1
-    models, info, bic = fit_all(key, X, k_values, k_max=k_max, reg=reg, tol=tol,
+    models, info, bic = fit_all(key, X, k_values, k_max=k_max, reg=reg, tol=tol, init=init,
                                 max_iter=max_iter)
     n_grid, n_roll = cost.shape[0], origins.shape[0]
     g = jnp.repeat(jnp.arange(n_grid), n_roll)
@@ -226,6 +228,7 @@ def cached_program(config: Config, times: tuple, n_devices: int):
   ev = Evaluator.from_config(config, times)
   return make_program(ev, n_devices=n_devices, k_max=int(max(sw.n_components)),
                       max_iter=md.max_iter, fast_compile=config.experiment.fast_compile,
+                      init=md.init,
                       chunk_size=getattr(sw, "chunk_size", DEFAULT_CHUNK) or None)
 
 

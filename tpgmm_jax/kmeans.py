@@ -92,17 +92,17 @@ def _lloyd(Y: jax.Array, centroids: jax.Array, active: jax.Array, max_iter: int)
 
 
 def init_kmeans(key: jax.Array, X: jax.Array, n_components: int, *, reg=1e-6, n_active=None,
-                max_iter: int = 100, standardize: bool = True) -> TPGMM:
+                max_iter: int = 100, standardize: bool = False) -> TPGMM:
   """k-means initialization on the stacked P*D vector, one assignment for all frames.
 
   k-means++ seeding then Lloyd iterations (at most `max_iter`, stopping once the assignments
   no longer change), then one M-step on the hard assignments (in the data's own units).
 
   The datapoints mix units (s, m, m/s, N): on the raw numbers the distances are those of
-  time and force alone (seconds and newtons outweigh centimetres), and the clusters become
-  time slices that ignore where the motion rests (the grasp, the placement). With
-  `standardize` (the default) every coordinate is scaled to unit variance over the data
-  first, so that position and velocity count as much as time.
+  time and force alone (seconds and newtons outweigh centimetres). With `standardize` every
+  coordinate is scaled to unit variance over the data first, so that position and velocity
+  count as much as time (off by default: the paper's plain k-means; neither reliably gave
+  time-localized components on the simulated task, see the README's "EM initialization").
 
   Args:
     key: PRNG key.
