@@ -153,3 +153,22 @@ def test_gain_limits_flags_explicit_step_and_force_gain():
   np.testing.assert_allclose(out["max_force_gain"], 3.0, rtol=1e-12)
   # sym([[0, 3, 0], [0, 0, 0], [0, 0, .5]]) has eigenvalues +-1.5 and 0.5
   np.testing.assert_allclose(out["max_force_gain_sym"], 1.5, rtol=1e-12)
+
+
+def test_shipped_quickstart_carries_the_object_on_the_wam(tmp_path):
+  """The README's first command, as shipped (WAM, 5 demonstrations, K = 10), at 2 new frame
+  pairs and without the perturbation runs: the learned controller works on the robot --
+  no unstable rollout, tracking under 1 cm, placement under 2 cm, torque saturation under
+  2 % of the physics steps, peak compensated force under 30 N, and both stability margins
+  positive at every step (sims.stability)."""
+  argv = ["run", "quickstart", "--out", str(tmp_path), "--quiet", "--set", "record.enabled=false",
+          "--set", "rollout.n_rollouts=2", "--set", "perturbation.enabled=false"]
+  assert main(argv) == 0
+  m = json.loads((tmp_path / "metrics.json").read_text())
+  assert m["rollouts_not_finite"] == 0 and m["rollouts_ik_failed"] == 0
+  assert m["tracking_error"]["max"] < 0.01
+  assert m["placement_error"]["max"] < 0.02
+  assert m["saturation"]["max"] < 0.02
+  assert m["peak_force"]["max"] < 30.0
+  assert m["stability"]["margins_positive"]
+  assert m["gain_limits"]["max_force_gain_sym"] <= 1.0 + 1e-5
