@@ -57,7 +57,12 @@ class OSCConfig:
       unstable (3 of 16 for seed 2, against 1), since the level end-effector's J6 has to
       travel from the start pose's posture through 0 (the wrist singularity) on the carry,
       and the pull resists that.
-    hold_yaw: also hold the rotation about the vertical (else roll and pitch only).
+    hold_yaw: also hold the rotation about the vertical (else roll and pitch only). Off by
+      default: with the tool plate level, the WAM's J6 = pi - J2 - J4 crosses 0 (J5 and J7
+      aligned, both vertical) on carries between the start and target frames, where the yaw
+      row of the task is singular; holding it there saturated J7 (rated 1.36 N m) and made 1
+      of 48 `paper` rollouts diverge. Left free, the yaw is set by the partner at the far end
+      and by the null-space damping.
     shape_inertia: add `J^T (Lambda [f; 0] - [f; m_f])` so that `xdd = u + f` (Eq. (16)).
     compensate: "gravity" (Eq. (2)'s tau_g) or "bias" (gravity plus Coriolis/centrifugal).
   """
@@ -67,7 +72,7 @@ class OSCConfig:
   orient_damping: float = 40.0
   null_damping: float = 10.0
   null_stiffness: float = 0.0
-  hold_yaw: bool = True
+  hold_yaw: bool = False
   shape_inertia: bool = True
   compensate: str = "gravity"
 
