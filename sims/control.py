@@ -51,12 +51,6 @@ class OSCConfig:
       `-null_damping H qd` projected into the null space, so that it damps every joint at the
       same rate whatever its inertia (the explicit step needs `physics_dt * rate < 2`; the
       empty-handed WAM's J7 has about 4e-4 kg m^2, which a fixed 1 N m s/rad would overdrive).
-    null_stiffness: 1/s^2, pull of the null-space motion toward a posture (`osc_torque`'s
-      `posture`, the rollout's initial joints): `-H (null_stiffness (q - posture) +
-      null_damping qd)` projected. Off by default: at 25 1/s^2 it made more `paper` rollouts
-      unstable (3 of 16 for seed 2, against 1), since the level end-effector's J6 has to
-      travel from the start pose's posture through 0 (the wrist singularity) on the carry,
-      and the pull resists that.
     hold_yaw: also hold the rotation about the vertical (else roll and pitch only). Off by
       default: with the tool plate level, the WAM's J6 = pi - J2 - J4 crosses 0 (J5 and J7
       aligned, both vertical) on carries between the start and target frames, where the yaw
@@ -71,7 +65,6 @@ class OSCConfig:
   orient_stiffness: float = 400.0
   orient_damping: float = 40.0
   null_damping: float = 10.0
-  null_stiffness: float = 0.0
   hold_yaw: bool = False
   shape_inertia: bool = True
   compensate: str = "gravity"
@@ -79,8 +72,7 @@ class OSCConfig:
   def __post_init__(self):
     if self.compensate not in ("gravity", "bias"):
       raise ValueError(f"compensate: expected 'gravity' or 'bias', got {self.compensate!r}")
-    for f in ("singular_damping", "orient_stiffness", "orient_damping", "null_damping",
-              "null_stiffness"):
+    for f in ("singular_damping", "orient_stiffness", "orient_damping", "null_damping"):
       if not getattr(self, f) >= 0.0:
         raise ValueError(f"{f}: expected a finite value >= 0, got {getattr(self, f)}")
 
@@ -144,8 +136,7 @@ class Torque(NamedTuple):
 
 def osc_torque(sm: SimModel, cfg: OSCConfig, d: mjx.Data, ee: EEState, u: jax.Array,
                f: jax.Array, rot_des: jax.Array, *, torque: jax.Array | None = None,
-               gravity: jax.Array | None = None, hold: jax.Array | float = 1.0,
-               posture: jax.Array | None = None) -> Torque:
+               gravity: jax.Array | None = None, hold: jax.Array | float = 1.0) -> Torque:
   """Eq. (2) with the orientation hold, null-space damping and the inertia shaping.
 
   Args:
@@ -161,8 +152,6 @@ def osc_torque(sm: SimModel, cfg: OSCConfig, d: mjx.Data, ee: EEState, u: jax.Ar
     hold: () in [0, 1], the strength of the orientation hold: its PD command and the
       cancellation of the measured moment are scaled by it (`1 - lift` while carrying, see
       the module docstring).
-    posture: (nv,) joint angles the null-space motion is pulled toward (redundant arms);
-      default: no pull (damping only).
 
   Returns:
     Torque: the clipped torques and whether any joint hit its limit.
@@ -182,10 +171,7 @@ def osc_torque(sm: SimModel, cfg: OSCConfig, d: mjx.Data, ee: EEState, u: jax.Ar
     jac, acc, f_unit, f_meas = ee.jacp, u, f, f
   m = jac.shape[0]
   null = sm.nv > m
-  a_null = cfg.null_damping * d.qvel
-  if posture is not None:
-    a_null = a_null + cfg.null_stiffness * (d.qpos - posture)
-  v_null = -(h @ a_null)
+  v_null = -cfg.null_damping * (h @ d.qvel)
   rhs = jnp.concatenate([jac.T, v_null[:, None]], axis=1) if null else jac.T
   hinv = jnp.linalg.solve(h, rhs)
   a_mat = jac @ hinv[:, :m] + cfg.singular_damping * jnp.eye(m, dtype=h.dtype)

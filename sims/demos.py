@@ -122,8 +122,7 @@ def _demo(env: Env, task, tp: TeacherParams, hp: human_lib.HumanParams, key, *, 
     # DOF) the orientation held, with no translational command (u = 0, no shaping): the
     # teacher's hand moves the end-effector against the arm's own inertia.
     held = control.osc_torque(st.sm, _TEACHING, st.d, ee, zeros3, zeros3, rot_des,
-                              gravity=interaction.gravity_torque(st), hold=1.0 - st.lift,
-                              posture=q0)
+                              gravity=interaction.gravity_torque(st), hold=1.0 - st.lift)
     tau = held.tau - friction * st.d.qvel
     out = interaction.advance(env, st, tau, xfrc, jax.random.fold_in(key, k))
     ok_new = ok & out.good

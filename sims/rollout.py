@@ -177,7 +177,7 @@ def rollout(env: Env, gains: ImpedanceGains, task: tasks_lib.Task,
     u = control.impedance_command(g, zeta)
     trq = control.osc_torque(st.sm, env.osc, st.d, ee, u, f_meas, rot_des,
                              torque=c.reading.torque, gravity=interaction.gravity_torque(st),
-                             hold=1.0 - st.lift, posture=q0)
+                             hold=1.0 - st.lift)
     f_h, grip = interaction.partner(st, human, t, c.grip, task.target_pos, c.f_b)
     out = interaction.advance(env, st, trq.tau, interaction.handle_wrench(st, f_h),
                               jax.random.fold_in(key_t, sub))

@@ -92,17 +92,11 @@ def _lloyd(Y: jax.Array, centroids: jax.Array, active: jax.Array, max_iter: int)
 
 
 def init_kmeans(key: jax.Array, X: jax.Array, n_components: int, *, reg=1e-6, n_active=None,
-                max_iter: int = 100, standardize: bool = False) -> TPGMM:
+                max_iter: int = 100) -> TPGMM:
   """k-means initialization on the stacked P*D vector, one assignment for all frames.
 
   k-means++ seeding then Lloyd iterations (at most `max_iter`, stopping once the assignments
-  no longer change), then one M-step on the hard assignments (in the data's own units).
-
-  The datapoints mix units (s, m, m/s, N): on the raw numbers the distances are those of
-  time and force alone (seconds and newtons outweigh centimetres). With `standardize` every
-  coordinate is scaled to unit variance over the data first, so that position and velocity
-  count as much as time (off by default: the paper's plain k-means; neither reliably gave
-  time-localized components on the simulated task, see the README's "EM initialization").
+  no longer change), then one M-step on the hard assignments.
 
   Args:
     key: PRNG key.
@@ -111,7 +105,6 @@ def init_kmeans(key: jax.Array, X: jax.Array, n_components: int, *, reg=1e-6, n_
     reg: () non-negative ridge added to every covariance.
     n_active: () int in [1, K], the number of components used (default K); may be traced.
     max_iter: static bound on Lloyd iterations.
-    standardize: scale each coordinate to unit variance before clustering (static).
 
   Returns:
     TP-GMM with weights (K,), means (K, P, D), covs (K, P, D, D), zero weight for
@@ -123,9 +116,6 @@ def init_kmeans(key: jax.Array, X: jax.Array, n_components: int, *, reg=1e-6, n_
   X = stack_observations(X)
   n_active = _check_init_args(X, n_components, n_active, reg)
   Y = X.reshape(X.shape[0], -1)
-  if standardize:
-    std = jnp.std(Y, axis=0)
-    Y = (Y - jnp.mean(Y, axis=0)) / jnp.where(std > 0, std, 1.0)
   active = jnp.arange(n_components) < n_active
   labels = _lloyd(Y, _kmeans_pp(key, Y, n_components), active, max_iter)
   return m_step(X, jax.nn.one_hot(labels, n_components, dtype=X.dtype), reg=reg)
