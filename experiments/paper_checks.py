@@ -1,6 +1,6 @@
-"""The paper's claims about its results (Section VI-B), measured on a reproduction.
+"""The paper's claims about its results (Section VI-B), measured as robust figures.
 
-Each check returns `{"value": float, "pass": bool}`; a value above 1 means the claim holds.
+Each claim is a ratio whose value above 1 means the claim holds on one reproduction:
 
 - Fig. 6 (r = 0.01): "at the beginning and end the robot is less stiff along x1 and stiffer
   along x2, x3; while carrying, stiff along x1 and compliant in the (x2, x3) plane", read on
@@ -13,13 +13,52 @@ Each check returns `{"value": float, "pass": bool}`; a value above 1 means the c
   in the middle of the task": two runs pushed by the same pulse at mid-task, one along x1 and
   one along x3; the peak deviation from the unperturbed run along the pushed axis:
     fig7_mid_deviation_x3_over_x1 = peak |dev_3| (push along x3) / peak |dev_1| (push x1).
+
+Resolution. Every numerator and denominator is floored at a stated resolution before the
+ratio is taken, so a quantity too small to mean anything cannot make a ratio explode:
+  - deviations: `DEVIATION_RESOLUTION` = 1 mm (a deviation below 1 mm counts as 1 mm). When
+    the robot cancels a push along x1 almost completely (0.05 mm) the old ratio was
+    `dev_3 / 0.05 mm`, hundreds; floored, a 10 mm x3 deviation reads 10. Both below 1 mm
+    reads 1: nothing was shown either way.
+  - stiffness: `STIFFNESS_RESOLUTION` = 1 s^-2 (K^P is an acceleration per metre on the
+    unit-mass model of Eq. (16): 1 s^-2 turns a 1 cm error into 1 cm/s^2, far below the
+    partner's pushes of ~1 m/s^2 per N).
+
+Spread. One reproduction, one seed, says little. `figures_*` measure the ratios on a batch of
+reproductions (new frames, several seeds); `summarize` reports, per claim, the median with a
+bootstrap confidence interval (resampling seeds, then reproductions within a seed: the
+reproductions of one seed share a model), the fraction of reproductions in which the claim
+holds with its Wilson interval, and a verdict: "holds" when the interval of the median lies
+above 1, "fails" when below, "undecided" otherwise. `describe` states each in words.
 """
 
+import math
+
 import numpy as np
+
+DEVIATION_RESOLUTION = 1e-3  # m: deviations below count as this
+STIFFNESS_RESOLUTION = 1.0   # 1/s^2: K^P diagonals below count as this
+
+# name -> (figure, the claim in words, how the figure is measured)
+CLAIMS = {
+    "fig6_begin_x2x3_over_x1": (
+        "Fig. 6", "at the beginning the robot is stiffer along x2 and x3 than along x1",
+        "min(K^P_22, K^P_33) / K^P_11 over the first 15 % of the task"),
+    "fig6_end_x2x3_over_x1": (
+        "Fig. 6", "at the end the robot is stiffer along x2 and x3 than along x1",
+        "min(K^P_22, K^P_33) / K^P_11 over the last 15 % of the task"),
+    "fig6_carry_x1_over_x2x3": (
+        "Fig. 6", "while carrying the robot is stiff along x1 and compliant in (x2, x3)",
+        "K^P_11 / max(K^P_22, K^P_33) over the middle 15 % of the task"),
+    "fig7_mid_deviation_x3_over_x1": (
+        "Fig. 7", "pushed mid-task, the robot resists along x1 and lets x3 deviate",
+        "peak |deviation| along x3 (pushed along x3) / along x1 (pushed along x1)"),
+}
 
 
 def _window(times: np.ndarray, start: float, stop: float) -> np.ndarray:
   """Boolean mask of the times in [start, stop] as fractions of the task's span."""
+  times = np.asarray(times, np.float64)
   span = times[-1] - times[0]
   u = (times - times[0]) / span if span > 0 else np.zeros_like(times)
   mask = (u >= start) & (u <= stop)
@@ -28,45 +67,171 @@ def _window(times: np.ndarray, start: float, stop: float) -> np.ndarray:
   return mask
 
 
-def _ratio(num: float, den: float) -> dict:
-  """The check `num / den > 1` (inf when den is 0 and num > 0; nan when both are 0)."""
-  with np.errstate(divide="ignore", invalid="ignore"):
-    value = float(np.float64(num) / np.float64(den))
+def floored_ratio(num, den, resolution: float):
+  """`max(num, res) / max(den, res)` elementwise (NaN stays NaN)."""
+  num, den = np.asarray(num, np.float64), np.asarray(den, np.float64)
+  with np.errstate(invalid="ignore"):
+    return np.fmax(num, resolution) / np.fmax(den, resolution) + 0.0 * (num + den)
+
+
+def _check(value) -> dict:
+  value = float(value)
   return {"value": value, "pass": bool(value > 1.0)}
 
 
-def stiffness_checks(times: np.ndarray, stiffness: np.ndarray, phase: float = 0.15) -> dict:
-  """Fig. 6 checks from the stiffness along a reproduction.
+def stiffness_figures(times: np.ndarray, stiffness: np.ndarray, phase: float = 0.15,
+                      resolution: float = STIFFNESS_RESOLUTION) -> dict[str, np.ndarray]:
+  """Fig. 6 figures of a batch of reproductions.
 
   Args:
     times: (T,) time of each step.
-    stiffness: (T, 3, 3) `K^P_t`.
+    stiffness: (..., T, 3, 3) `K^P_t` (any leading batch shape).
     phase: length of the beginning / end / carrying windows, fraction of the duration.
+    resolution: 1/s^2, floor of each phase-averaged diagonal.
+
+  Returns:
+    name -> (...) ratios.
   """
-  kp = np.diagonal(np.asarray(stiffness, np.float64), axis1=1, axis2=2)
-  begin = kp[_window(times, 0.0, phase)].mean(0)
-  end = kp[_window(times, 1.0 - phase, 1.0)].mean(0)
-  carry = kp[_window(times, 0.5 - phase / 2, 0.5 + phase / 2)].mean(0)
+  kp = np.diagonal(np.asarray(stiffness, np.float64), axis1=-2, axis2=-1)  # (..., T, 3)
+  mean = lambda a, b: kp[..., _window(times, a, b), :].mean(-2)  # noqa: E731
+  begin, end = mean(0.0, phase), mean(1.0 - phase, 1.0)
+  carry = mean(0.5 - phase / 2, 0.5 + phase / 2)
+  lo = lambda k: np.minimum(k[..., 1], k[..., 2])  # noqa: E731
+  hi = lambda k: np.maximum(k[..., 1], k[..., 2])  # noqa: E731
   return {
-      "fig6_begin_x2x3_over_x1": _ratio(min(begin[1], begin[2]), begin[0]),
-      "fig6_end_x2x3_over_x1": _ratio(min(end[1], end[2]), end[0]),
-      "fig6_carry_x1_over_x2x3": _ratio(carry[0], max(carry[1], carry[2])),
+      "fig6_begin_x2x3_over_x1": floored_ratio(lo(begin), begin[..., 0], resolution),
+      "fig6_end_x2x3_over_x1": floored_ratio(lo(end), end[..., 0], resolution),
+      "fig6_carry_x1_over_x2x3": floored_ratio(carry[..., 0], hi(carry), resolution),
   }
 
 
-def peak_deviation(deviation: np.ndarray, axis: int) -> float:
-  """Peak |deviation| (T, 3) along a 1-based axis."""
-  return float(np.max(np.abs(np.asarray(deviation)[:, axis - 1])))
-
-
-def perturbation_checks(deviations: dict[int, np.ndarray]) -> dict:
-  """Fig. 7 check from the deviations (T, 3) of runs pushed along axis 1 and axis 3.
+def deviation_figures(deviations: dict[int, np.ndarray],
+                      resolution: float = DEVIATION_RESOLUTION) -> dict[str, np.ndarray]:
+  """Fig. 7 figure of a batch of pushed reproductions.
 
   Args:
-    deviations: pushed axis (1-based) -> (T, 3) deviation of that run from the unperturbed
-      one. Without both axes 1 and 3 there is nothing to check (empty result).
+    deviations: pushed axis (1-based) -> (..., T, 3) deviation of that run from the
+      unperturbed one, m. Without both axes 1 and 3 there is nothing to measure ({}).
+    resolution: m, floor of each peak deviation.
+
+  Returns:
+    {"fig7_mid_deviation_x3_over_x1": (...) ratios} or {}.
   """
   if 1 not in deviations or 3 not in deviations:
     return {}
-  return {"fig7_mid_deviation_x3_over_x1":
-          _ratio(peak_deviation(deviations[3], 3), peak_deviation(deviations[1], 1))}
+  return {"fig7_mid_deviation_x3_over_x1": floored_ratio(
+      peak_deviation(deviations[3], 3), peak_deviation(deviations[1], 1), resolution)}
+
+
+def stiffness_checks(times: np.ndarray, stiffness: np.ndarray, phase: float = 0.15,
+                     resolution: float = STIFFNESS_RESOLUTION) -> dict:
+  """Fig. 6 checks of one reproduction: name -> {"value", "pass"}; stiffness (T, 3, 3)."""
+  return {k: _check(v) for k, v in
+          stiffness_figures(times, stiffness, phase, resolution).items()}
+
+
+def peak_deviation(deviation: np.ndarray, axis: int) -> np.ndarray:
+  """Peak |deviation| (..., T, 3) along a 1-based axis: (...)."""
+  return np.max(np.abs(np.asarray(deviation, np.float64)[..., axis - 1]), axis=-1)
+
+
+def perturbation_checks(deviations: dict[int, np.ndarray],
+                        resolution: float = DEVIATION_RESOLUTION) -> dict:
+  """Fig. 7 check of one reproduction (deviations (T, 3) per pushed axis); {} without both."""
+  return {k: _check(v) for k, v in deviation_figures(deviations, resolution).items()}
+
+
+def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+  """Wilson score interval of a binomial proportion k / n ((nan, nan) when n = 0)."""
+  if n == 0:
+    return (math.nan, math.nan)
+  z = _normal_quantile(0.5 + confidence / 2)
+  p = k / n
+  centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+  half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+  return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _normal_quantile(q: float) -> float:
+  """Inverse standard normal CDF (bisection on erf; the stdlib has no scipy)."""
+  lo, hi = -10.0, 10.0
+  for _ in range(100):
+    mid = 0.5 * (lo + hi)
+    lo, hi = (mid, hi) if 0.5 * (1 + math.erf(mid / math.sqrt(2))) < q else (lo, mid)
+  return 0.5 * (lo + hi)
+
+
+def bootstrap_median(values: np.ndarray, groups: np.ndarray | None = None, *,
+                     confidence: float = 0.95, n_boot: int = 2000, seed: int = 0
+                     ) -> tuple[float, float, float]:
+  """Median of `values` (n,) with a percentile bootstrap interval.
+
+  With `groups` (n,) (e.g. the seed of each reproduction) the bootstrap is clustered: it
+  resamples groups with replacement, then values within each drawn group.
+
+  Returns:
+    (median, low, high); NaN when there are no values.
+  """
+  v = np.asarray(values, np.float64)
+  g = np.zeros(len(v), int) if groups is None else np.asarray(groups)
+  if not v.size:
+    return (math.nan, math.nan, math.nan)
+  rng = np.random.default_rng(seed)
+  labels = np.unique(g)
+  members = [v[g == lab] for lab in labels]
+  stats = np.empty(n_boot)
+  for i in range(n_boot):
+    drawn = rng.integers(len(labels), size=len(labels)) if len(labels) > 1 else [0]
+    sample = np.concatenate([rng.choice(members[j], size=len(members[j])) for j in drawn])
+    stats[i] = np.median(sample)
+  alpha = (1 - confidence) / 2
+  lo, hi = np.quantile(stats, [alpha, 1 - alpha])
+  return (float(np.median(v)), float(lo), float(hi))
+
+
+def summarize(figures: dict[str, np.ndarray], groups: np.ndarray | None = None, *,
+              confidence: float = 0.95, n_boot: int = 2000, seed: int = 0) -> dict:
+  """Per claim, the spread of its figure over n reproductions.
+
+  Args:
+    figures: name -> (n,) ratios (`stiffness_figures`, `deviation_figures`, flattened).
+      Non-finite entries (a failed reproduction) are left out and counted.
+    groups: (n,) cluster label of each reproduction (its seed), for the bootstrap.
+
+  Returns:
+    name -> {"figure", "claim", "measure", "n", "n_invalid", "median", "ci" [lo, hi],
+    "holds" (count of ratios > 1), "fraction", "fraction_ci" [lo, hi], "verdict"
+    ("holds" | "fails" | "undecided"), "confidence", "value" (the median), "pass"
+    (verdict == "holds")}.
+  """
+  out = {}
+  for name, values in figures.items():
+    v = np.asarray(values, np.float64).reshape(-1)
+    g = None if groups is None else np.asarray(groups).reshape(-1)
+    ok = np.isfinite(v)
+    med, lo, hi = bootstrap_median(v[ok], None if g is None else g[ok],
+                                   confidence=confidence, n_boot=n_boot, seed=seed)
+    k, n = int(np.sum(v[ok] > 1.0)), int(ok.sum())
+    verdict = "holds" if lo > 1.0 else "fails" if hi < 1.0 else "undecided"
+    figure, claim, measure = CLAIMS.get(name, ("", name, ""))
+    out[name] = {"figure": figure, "claim": claim, "measure": measure, "n": n,
+                 "n_invalid": int((~ok).sum()), "median": med, "ci": [lo, hi], "holds": k,
+                 "fraction": k / n if n else math.nan,
+                 "fraction_ci": list(wilson_interval(k, n, confidence)), "verdict": verdict,
+                 "confidence": confidence, "value": med, "pass": verdict == "holds"}
+  return out
+
+
+def describe(summary: dict) -> list[str]:
+  """One sentence per claim of a `summarize` result."""
+  lines = []
+  for name, s in summary.items():
+    pct = int(round(100 * s["confidence"]))
+    lo, hi = s["ci"]
+    flo, fhi = s["fraction_ci"]
+    lines.append(
+        f"[{s['verdict'].upper()}] {s['figure']}: {s['claim']}. {s['measure']}: median "
+        f"{s['median']:.3g} ({pct} % CI {lo:.3g} to {hi:.3g}); > 1 in {s['holds']} of "
+        f"{s['n']} reproductions ({100 * s['fraction']:.0f} %, {pct} % CI "
+        f"{100 * flo:.0f} to {100 * fhi:.0f} %) [{name}]")
+  return lines

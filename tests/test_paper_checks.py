@@ -1,0 +1,101 @@
+"""experiments.paper_checks: floors, batch figures and their spread, on inputs with known answers."""
+
+import math
+
+import numpy as np
+import pytest
+
+from experiments import paper_checks as pc
+
+
+def _stiffness(begin, carry, end, t=101):
+  """(T, 3, 3) diagonal K^P equal to `begin` / `carry` / `end` (3,) in the three windows."""
+  times = np.linspace(0.0, 10.0, t)
+  u = times / times[-1]
+  k = np.where((u <= 0.15)[:, None], begin, np.where((u >= 0.85)[:, None], end, carry))
+  return times, np.einsum("ti,ij->tij", k, np.eye(3))
+
+
+def test_floored_ratio_bounds_a_vanishing_denominator():
+  # The robot cancels the x1 push (0.05 mm): the ratio reads the x3 deviation over 1 mm.
+  assert pc.floored_ratio(10e-3, 5e-5, 1e-3) == pytest.approx(10.0)
+  assert pc.floored_ratio(2e-4, 5e-5, 1e-3) == 1.0  # both below the resolution: no claim
+  assert pc.floored_ratio(4e-3, 2e-3, 1e-3) == pytest.approx(2.0)  # above it: unchanged
+  assert math.isnan(pc.floored_ratio(np.nan, 1.0, 1e-3))
+
+
+def test_stiffness_figures_known_windows():
+  times, k = _stiffness([2.0, 8.0, 6.0], [50.0, 10.0, 20.0], [4.0, 3.0, 12.0])
+  checks = pc.stiffness_checks(times, k)
+  assert checks["fig6_begin_x2x3_over_x1"]["value"] == pytest.approx(3.0)
+  assert checks["fig6_end_x2x3_over_x1"]["value"] == pytest.approx(0.75)
+  assert checks["fig6_carry_x1_over_x2x3"]["value"] == pytest.approx(2.5)
+  assert [c["pass"] for c in checks.values()] == [True, False, True]
+
+
+def test_stiffness_floor_applies_to_phase_means():
+  times, k = _stiffness([0.0, 0.5, 0.2], [50.0, 10.0, 20.0], [1e-3, 30.0, 40.0])
+  figs = pc.stiffness_figures(times, k, resolution=1.0)
+  assert figs["fig6_begin_x2x3_over_x1"] == 1.0  # all below 1/s^2
+  assert figs["fig6_end_x2x3_over_x1"] == pytest.approx(30.0)
+
+
+def test_batch_figures_match_one_by_one():
+  rng = np.random.default_rng(0)
+  times = np.linspace(0, 5, 60)
+  k = rng.uniform(0.5, 100, (2, 4, 60, 3)) * np.ones((1, 1, 1, 3))
+  kp = np.einsum("abti,ij->abtij", k, np.eye(3))
+  dev = {1: rng.normal(0, 3e-3, (2, 4, 60, 3)), 3: rng.normal(0, 3e-3, (2, 4, 60, 3))}
+  figs = pc.stiffness_figures(times, kp) | pc.deviation_figures(dev)
+  for a in range(2):
+    for b in range(4):
+      one = pc.stiffness_checks(times, kp[a, b]) | pc.perturbation_checks(
+          {1: dev[1][a, b], 3: dev[3][a, b]})
+      for name, c in one.items():
+        assert figs[name].shape == (2, 4)
+        assert figs[name][a, b] == pytest.approx(c["value"])
+  assert pc.deviation_figures({1: dev[1]}) == {}
+
+
+def test_wilson_interval_known_values():
+  assert pc._normal_quantile(0.975) == pytest.approx(1.959964, abs=1e-6)
+  lo, hi = pc.wilson_interval(8, 10)
+  assert (lo, hi) == pytest.approx((0.4902, 0.9433), abs=1e-4)
+  assert pc.wilson_interval(0, 20)[0] == pytest.approx(0.0, abs=1e-12)
+  assert pc.wilson_interval(20, 20)[1] == pytest.approx(1.0, abs=1e-12)
+  assert pc.wilson_interval(0, 20)[1] == pytest.approx(0.1611, abs=1e-4)
+  assert all(math.isnan(v) for v in pc.wilson_interval(0, 0))
+
+
+@pytest.mark.parametrize("median,verdict", [(2.0, "holds"), (1.0, "undecided"),
+                                            (0.5, "fails")])
+def test_summarize_verdicts_from_known_medians(median, verdict):
+  rng = np.random.default_rng(1)
+  values = median * np.exp(rng.normal(0.0, 0.3, 200))
+  s = pc.summarize({"fig6_carry_x1_over_x2x3": values})["fig6_carry_x1_over_x2x3"]
+  lo, hi = s["ci"]
+  assert lo <= median <= hi and hi - lo < 0.3 * median
+  assert s["verdict"] == verdict and s["pass"] == (verdict == "holds")
+  assert s["n"] == 200 and s["holds"] == int(np.sum(values > 1))
+  flo, fhi = s["fraction_ci"]
+  assert flo <= s["fraction"] <= fhi
+
+
+def test_clustered_bootstrap_is_wider_when_seeds_share_an_offset():
+  rng = np.random.default_rng(2)
+  offsets = rng.normal(0.0, 0.5, 6)  # a per-seed shift shared by its reproductions
+  values = np.exp(np.repeat(offsets, 20) + rng.normal(0.0, 0.05, 120))
+  groups = np.repeat(np.arange(6), 20)
+  _, lo_iid, hi_iid = pc.bootstrap_median(values)
+  _, lo_cl, hi_cl = pc.bootstrap_median(values, groups)
+  assert hi_cl - lo_cl > 2.0 * (hi_iid - lo_iid)
+
+
+def test_summarize_counts_failed_reproductions_and_describes_in_words():
+  values = np.array([2.0, 3.0, np.nan, 2.5, 4.0])
+  s = pc.summarize({"fig7_mid_deviation_x3_over_x1": values})
+  assert s["fig7_mid_deviation_x3_over_x1"]["n"] == 4
+  assert s["fig7_mid_deviation_x3_over_x1"]["n_invalid"] == 1
+  (line,) = pc.describe(s)
+  assert line.startswith("[HOLDS] Fig. 7: pushed mid-task") and "4 of 4" in line
+  assert "95 % CI" in line
