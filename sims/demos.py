@@ -30,8 +30,36 @@ conclusions; the frames come from `sims.sample_tasks`.
 
 Recorded at `n_samples` instants: `xi = [t, x, xd, f]` (D = 10), x the `ee` position, f the
 payload-compensated wrist force (world frame, `sims.sensing`).
+
+The teacher's sources of variability (`Variability`, physical units; every default is the
+teacher as it was before these keys existed, `None` meaning a value relative to the
+duration or the reach), each from the task as Section VI-A describes it:
+  - approach_timing, s: when the teacher's hand reaches the handle. A person's reach to an
+    object varies in duration by about 10 % (0.2 s of a 2.2 s reach; default 2 % of the
+    duration, half-width). It moves the robot along the approach direction in frame S.
+  - carry_timing, s: when the joint carry starts and ends (default 2 % of the duration).
+  - release_timing, s: when the teacher moves away after the release (default 2 %). It moves
+    the robot along the retreat direction in frame T.
+  - approach_distance, m: half-width of where along the approach direction the reach
+    starts (default 0: the reach starts from one pre-grasp point of frame S).
+  - approach_elevation, retreat_elevation, rad: the approach / retreat direction's angle
+    above the horizontal, in the frame's x1-x3 plane (defaults 45 deg and 63.4 deg: the
+    offsets `(-0.10, 0, 0.10)` and `(-0.06, 0, 0.12)` reach). Not a variability: the
+    geometry along which the timing variabilities above show, so the direction of Fig. 6's
+    anisotropy at the beginning and the end. Section VI-A does not state it.
+  - grasp_offset, m: std per axis of frame S of where the hand takes the handle (the object
+    is placed at x^T with the same offset; default 0).
+  - height, m: range of the carry's peak height, the teacher's height preference (default
+    8 % to 17 % of the reach, uniform).
+  - lateral, m: std of the carry path's sideways (world y) excursion at mid-carry, the
+    teacher's lateral preference (default 0: in the vertical plane of start and target).
+  - partner_lag, s: range of the partner's timing lag behind the teacher (default -1 % to
+    4 % of the duration); partner_height, m: std of the partner's peak-height error
+    (default 1 % of the reach); partner_lateral, m: std of the partner's sideways
+    excursion (default 0).
 """
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -59,6 +87,8 @@ class Demos(NamedTuple):
     plan: (N, T, 3) the teacher's intended path at the samples.
     height: (N,) m, the carry's peak height.
     finite: (N,) bool, False when a demonstration went unstable.
+    teacher: TeacherParams of the N plans (N leading axis).
+    variability: the resolved `Variability` the demonstrations were drawn with.
   """
 
   data: jax.Array
@@ -69,10 +99,84 @@ class Demos(NamedTuple):
   plan: jax.Array
   height: jax.Array
   finite: jax.Array
+  teacher: object = None
+  variability: object = None
+
+
+class Variability(NamedTuple):
+  """The teacher's sources of variability (module docstring); None: the default rule.
+
+  Attributes:
+    approach_timing, carry_timing, release_timing: s, half-widths (uniform) of the phase
+      times' jitter (None: 2 % of the duration).
+    approach_distance: m, half-width (uniform) of the reach's start along its direction.
+    approach_elevation, retreat_elevation: rad (None: 45 deg, atan(2) = 63.4 deg).
+    grasp_offset: m, std per axis (frame S) of the grasp point.
+    height: (lo, hi) m, the carry's peak height (None: (0.08, 0.17) reach).
+    lateral: m, std of the carry's sideways excursion.
+    partner_lag: (lo, hi) s (None: (-0.01, 0.04) duration).
+    partner_height: m, std (None: 0.01 reach). partner_lateral: m, std.
+  """
+
+  approach_timing: float | None = None
+  carry_timing: float | None = None
+  release_timing: float | None = None
+  approach_distance: float = 0.0
+  approach_elevation: float | None = None
+  retreat_elevation: float | None = None
+  grasp_offset: float = 0.0
+  height: tuple | None = None
+  lateral: float = 0.0
+  partner_lag: tuple | None = None
+  partner_height: float | None = None
+  partner_lateral: float = 0.0
+
+  def resolve(self, duration: float, reach: float) -> "Variability":
+    """Every None replaced by its default for a task of `duration` s and an arm's `reach` m."""
+    dflt = dict(approach_timing=0.02 * duration, carry_timing=0.02 * duration,
+                release_timing=0.02 * duration, approach_elevation=np.pi / 4,
+                retreat_elevation=float(np.arctan2(0.12, 0.06)),
+                height=(0.08 * reach, 0.17 * reach),
+                partner_lag=(-0.01 * duration, 0.04 * duration), partner_height=0.01 * reach)
+    out = {k: (dflt[k] if v is None else v) for k, v in self._asdict().items()}
+    out["height"], out["partner_lag"] = tuple(out["height"]), tuple(out["partner_lag"])
+    for k, v in out.items():
+      lo = v[0] if isinstance(v, tuple) else v
+      if k not in ("approach_elevation", "retreat_elevation", "partner_lag") and lo < 0:
+        raise ValueError(f"variability.{k}: expected >= 0, got {v}")
+      if isinstance(v, tuple) and (len(v) != 2 or v[0] > v[1]):
+        raise ValueError(f"variability.{k}: expected (lo, hi) with lo <= hi, got {v}")
+    return Variability(**out)
+
+  @classmethod
+  def from_keys(cls, keys: dict) -> "Variability":
+    """From a mapping of field -> value where an empty sequence means the default (None);
+    unknown names raise ValueError listing the fields (for configs)."""
+    bad = sorted(set(keys) - set(cls._fields))
+    if bad:
+      raise ValueError(f"variability: unknown {bad}; expected some of {list(cls._fields)}")
+    empty = lambda v: isinstance(v, (tuple, list)) and len(v) == 0  # noqa: E731
+    return cls(**{k: (None if empty(v) else tuple(v) if isinstance(v, list) else v)
+                  for k, v in keys.items()})
+
+
+def _offsets(reach: float, v: Variability):
+  """(3,) approach and retreat offsets (frames S and T) of today's lengths, v's angles."""
+  app, ret = np.hypot(0.10, 0.10) * reach, np.hypot(0.06, 0.12) * reach
+  e = lambda a: np.array([-np.cos(a), 0.0, np.sin(a)])  # noqa: E731
+  return app * e(v.approach_elevation), ret * e(v.retreat_elevation)
 
 
 class TeacherParams(NamedTuple):
-  """One demonstration's plan (times in s). All fields ()."""
+  """One demonstration's plan (times in s, lengths in m). Fields () unless noted.
+
+  Attributes:
+    approach_end, carry_start, carry_end, retreat_start, retreat_end: phase times.
+    height: the carry's peak height. lateral: its sideways excursion at mid-carry.
+    o_app: (3,) the pre-grasp point from the grasp point, frame S. o_ret: (3,) the retreat's
+      end from the release point, frame T. grasp: (3,) the grasp point from the object's
+      origin (frame S; the same offset at the target in frame T).
+  """
 
   approach_end: jax.Array
   carry_start: jax.Array
@@ -80,29 +184,40 @@ class TeacherParams(NamedTuple):
   retreat_start: jax.Array
   retreat_end: jax.Array
   height: jax.Array
+  lateral: jax.Array
+  o_app: jax.Array
+  o_ret: jax.Array
+  grasp: jax.Array
 
 
-def _teacher_plan(tp: TeacherParams, t, task: tasks_lib.Task, o_app, o_ret):
+def _grasp_points(tp: TeacherParams, task: tasks_lib.Task):
+  """(3,) where the hand holds the object at the start and at the target."""
+  return task.start_pos + task.start_rot @ tp.grasp, task.target_pos + task.target_rot @ tp.grasp
+
+
+def _teacher_plan(tp: TeacherParams, t, task: tasks_lib.Task):
   """Teacher's intended position and velocity (3,) at time t."""
-  a_s = task.start_pos + task.start_rot @ o_app
-  r_t = task.target_pos + task.target_rot @ o_ret
+  g_s, g_t = _grasp_points(tp, task)
+  a_s = g_s + task.start_rot @ tp.o_app
+  r_t = g_t + task.target_rot @ tp.o_ret
   zero = jnp.zeros((), t.dtype)
-  p1, v1 = human_lib.bell_path(t, zero, tp.approach_end, a_s, task.start_pos, zero)
-  p2, v2 = human_lib.bell_path(t, tp.carry_start, tp.carry_end, task.start_pos,
-                               task.target_pos, tp.height)
-  p3, v3 = human_lib.bell_path(t, tp.retreat_start, tp.retreat_end, task.target_pos, r_t, zero)
+  p1, v1 = human_lib.bell_path(t, zero, tp.approach_end, a_s, g_s, zero)
+  p2, v2 = human_lib.bell_path(t, tp.carry_start, tp.carry_end, g_s, g_t, tp.height,
+                               tp.lateral)
+  p3, v3 = human_lib.bell_path(t, tp.retreat_start, tp.retreat_end, g_t, r_t, zero)
   phase2, phase3 = t >= tp.carry_start, t >= tp.retreat_start
   p = jnp.where(phase3, p3, jnp.where(phase2, p2, p1))
   v = jnp.where(phase3, v3, jnp.where(phase2, v2, v1))
   return p, v
 
 
-def _demo(env: Env, task, tp: TeacherParams, hp: human_lib.HumanParams, key, *, n_samples,
-          rec_sub, o_app, o_ret, k_t, d_t, friction):
+def _demo(env: Env, task, tp: TeacherParams, hp: human_lib.HumanParams, key, k_t, d_t,
+          friction, *, n_samples, rec_sub):
   sm = env.sm
   dtype = sm.mx.opt.timestep.dtype
   dt = jnp.asarray(sm.physics_dt, dtype)
-  a_s = task.start_pos + task.start_rot @ o_app
+  g_s, g_t = _grasp_points(tp, task)
+  a_s = g_s + task.start_rot @ tp.o_app
   q0, _ = ik.solve_ik(sm, a_s, iters=env.ik_iters)
   rot_des = ik.home_orientation(sm, dtype)
   zeros3 = jnp.zeros(3, dtype)
@@ -113,10 +228,10 @@ def _demo(env: Env, task, tp: TeacherParams, hp: human_lib.HumanParams, key, *, 
     t = k * dt
     st = interaction.sense(env, hp, t, d)
     ee = st.ee
-    p, v = _teacher_plan(tp, t, task, o_app, o_ret)
+    p, v = _teacher_plan(tp, t, task)
     f_teach = k_t * (p - ee.x) + d_t * (v - ee.xd)
     wrench = physics.point_wrench(st.d, sm.link_body, ee.x, f_teach)
-    f_h, grip = interaction.partner(st, hp, t, grip, task.target_pos, 0.0)
+    f_h, grip = interaction.partner(st, hp, t, grip, g_t, 0.0)
     xfrc = interaction.handle_wrench(st, f_h).at[sm.link_body].add(wrench.astype(dtype))
     # The arm in teaching mode: the shared load's gravity compensation, and (arms with the
     # DOF) the orientation held, with no translational command (u = 0, no shaping): the
@@ -142,9 +257,16 @@ def _demo(env: Env, task, tp: TeacherParams, hp: human_lib.HumanParams, key, *, 
   return data, plan, ok
 
 
+@functools.lru_cache(maxsize=8)
+def _batched(n_samples: int, rec_sub: int, options: tuple):
+  run = functools.partial(_demo, n_samples=n_samples, rec_sub=rec_sub)
+  fn = jax.vmap(run, in_axes=(None, 0, 0, 0, 0, None, None, None))
+  return jax.jit(fn, compiler_options=dict(options) or None)
+
+
 def generate_demos(env: Env, key: jax.Array, n_demos: int = 5, *, n_samples: int = 200,
                    duration: float = 8.0, tasks: tasks_lib.Task | None = None,
-                   height=(0.08, 0.17), timing: float = 0.02, partner_lag=(-0.01, 0.04),
+                   variability: Variability | None = None,
                    teacher_stiffness: float = 400.0, teacher_damping: float = 60.0,
                    friction: float = 0.2, compiler_options: dict | None = None) -> Demos:
   """Simulates N kinesthetic demonstrations (see the module docstring). Runs jit(vmap).
@@ -153,19 +275,18 @@ def generate_demos(env: Env, key: jax.Array, n_demos: int = 5, *, n_samples: int
     env: the Env (its noise_std applies to the recorded force).
     key: PRNG key. n_demos: N (the paper: 5). n_samples: T. duration: s.
     tasks: N start/target frames; default `sims.sample_tasks(key, N, env.sm)`.
-    height: range of the carry's peak height, fraction of the arm's reach (uniform).
-    timing: half-width of the jitter of every phase time, fraction of the duration.
-    partner_lag: range of the partner's timing lag behind the teacher, fraction of duration.
+    variability: the teacher's sources of variability (`Variability`; default: all
+      defaults). Its draws for one key do not depend on the other sources' values.
     teacher_stiffness, teacher_damping: K_t (N/m), D_t (N s/m) of the teacher's hand.
     friction: N m s/rad, joint viscous friction of the gravity-compensated arm.
     compiler_options: XLA options of the compile (e.g. `sims.FAST_COMPILE` in tests).
 
   Returns:
-    Demos (N demonstrations, T samples, D = 10).
+    Demos (N demonstrations, T samples, D = 10); `variability` the resolved one.
 
   Raises:
-    ValueError: bad sizes, a recording period that is not a whole number of physics
-      steps, or frames out of reach.
+    ValueError: bad sizes or variabilities, a recording period that is not a whole number
+      of physics steps, or frames out of reach.
   """
   sm = env.sm
   if n_demos < 1 or n_samples < 2 or not duration > 0:
@@ -176,34 +297,47 @@ def generate_demos(env: Env, key: jax.Array, n_demos: int = 5, *, n_samples: int
   if rec_sub < 1 or abs(ratio - rec_sub) > 1e-6:
     raise ValueError(f"duration / n_samples: expected a whole multiple of physics_dt="
                      f"{sm.physics_dt}, got {duration / n_samples}")
+  v = (variability or Variability()).resolve(duration, sm.reach)
   dtype = sm.mx.opt.timestep.dtype
   k_task, k_h, k_t, k_p, k_n = jax.random.split(key, 5)
+  k_dist, k_grasp, k_lat = jax.random.split(jax.random.fold_in(key, 7), 3)
   if tasks is None:
     tasks = tasks_lib.sample_tasks(k_task, n_demos, sm, dtype=dtype)
-  o_app = np.array([-0.10, 0.0, 0.10]) * sm.reach
-  o_ret = np.array([-0.06, 0.0, 0.12]) * sm.reach
-  apex = np.asarray(tasks.start_pos) + np.array([0, 0, height[1] * sm.reach])
-  pre = np.asarray(tasks.start_pos) + np.einsum("nij,j->ni", np.asarray(tasks.start_rot), o_app)
-  post = (np.asarray(tasks.target_pos)
-          + np.einsum("nij,j->ni", np.asarray(tasks.target_rot), o_ret))
-  tasks_lib.check_task(sm, tasks, extra_points=(apex, pre, post))
   if np.shape(tasks.start_pos)[0] != n_demos:
     raise ValueError(f"tasks: expected {n_demos} tasks, got {np.shape(tasks.start_pos)[0]}")
-  u = lambda k, lo, hi, n=n_demos: jax.random.uniform(k, (n,), dtype, lo, hi)
-  jit = lambda k: u(k, -timing, timing) * duration
+  u = lambda k, lo, hi, n=n_demos: jax.random.uniform(k, (n,), dtype, lo, hi)  # noqa: E731
+  normal = lambda k, shape: jax.random.normal(k, shape, dtype)  # noqa: E731
+  o_app, o_ret = _offsets(sm.reach, v)
+  scale = 1.0 + u(k_dist, -v.approach_distance, v.approach_distance) / np.linalg.norm(o_app)
+  o_apps = scale[:, None] * jnp.asarray(o_app, dtype)
+  grasp = v.grasp_offset * normal(k_grasp, (n_demos, 3))
+  rot_s, rot_t = np.asarray(tasks.start_rot), np.asarray(tasks.target_rot)
+  g_s = np.asarray(tasks.start_pos) + np.einsum("nij,nj->ni", rot_s, np.asarray(grasp))
+  g_t = np.asarray(tasks.target_pos) + np.einsum("nij,nj->ni", rot_t, np.asarray(grasp))
+  apex = g_s + np.array([0, 0, v.height[1]])
+  pre = g_s + np.einsum("nij,nj->ni", rot_s, np.asarray(o_apps))
+  post = g_t + np.einsum("nij,j->ni", rot_t, o_ret)
+  tasks_lib.check_task(sm, tasks, extra_points=(apex, pre, post))
   kt = jax.random.split(k_t, 5)
-  heights = u(k_h, height[0], height[1]) * sm.reach
-  tp = TeacherParams(0.22 * duration + jit(kt[0]), 0.30 * duration + jit(kt[1]),
-                     0.70 * duration + jit(kt[2]), 0.85 * duration + jit(kt[3]),
-                     0.98 * duration + jit(kt[4]), heights)
-  humans = human_lib.partners_following(k_p, tp.carry_start, tp.carry_end, heights, duration,
-                                        reach=sm.reach, lag=partner_lag, dtype=dtype)
-  run = lambda task, tp_i, hp, k: _demo(
-      env, task, tp_i, hp, k, n_samples=n_samples, rec_sub=rec_sub,
-      o_app=jnp.asarray(o_app, dtype), o_ret=jnp.asarray(o_ret, dtype), k_t=teacher_stiffness,
-      d_t=teacher_damping, friction=friction)
-  data, plan, ok = jax.jit(jax.vmap(run), compiler_options=compiler_options)(tasks, tp, humans, jax.random.split(k_n, n_demos))
+  jit_a = lambda k: u(k, -v.approach_timing, v.approach_timing)  # noqa: E731
+  jit_c = lambda k: u(k, -v.carry_timing, v.carry_timing)  # noqa: E731
+  jit_r = lambda k: u(k, -v.release_timing, v.release_timing)  # noqa: E731
+  heights = u(k_h, v.height[0], v.height[1])
+  tp = TeacherParams(0.22 * duration + jit_a(kt[0]), 0.30 * duration + jit_c(kt[1]),
+                     0.70 * duration + jit_c(kt[2]), 0.85 * duration + jit_r(kt[3]),
+                     0.98 * duration + jit_r(kt[4]), heights,
+                     v.lateral * normal(k_lat, (n_demos,)), o_apps,
+                     jnp.broadcast_to(jnp.asarray(o_ret, dtype), (n_demos, 3)), grasp)
+  humans = human_lib.partners_following(
+      k_p, tp.carry_start, tp.carry_end, heights, duration, reach=sm.reach,
+      lag=(v.partner_lag[0] / duration, v.partner_lag[1] / duration),
+      height_noise=v.partner_height / sm.reach, lateral_noise=v.partner_lateral, dtype=dtype)
+  options = tuple(sorted((compiler_options or {}).items()))
+  f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+  data, plan, ok = _batched(n_samples, rec_sub, options)(
+      env, tasks, tp, humans, jax.random.split(k_n, n_demos), f(teacher_stiffness),
+      f(teacher_damping), f(friction))
   origins = jnp.stack([tasks.start_pos, tasks.target_pos], axis=1)
   rots = jnp.stack([tasks.start_rot, tasks.target_rot], axis=1)
   a, b = jax.vmap(make_frames)(origins, rots)
-  return Demos(data, a, b, tasks, humans, plan, heights, ok)
+  return Demos(data, a, b, tasks, humans, plan, heights, ok, tp, v)

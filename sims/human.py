@@ -32,6 +32,8 @@ class HumanParams(NamedTuple):
     ramp: () s, duration of the force ramps after the grasp and before the release.
     path_start, path_end: () s, when the partner's planned carry starts and ends.
     peak_height: () m, height of the bell-shaped bump of the plan above the straight line.
+    lateral: () m, sideways (world y) excursion of the plan at mid-carry: the partner's
+      lateral preference (0: the straight line's vertical plane).
     stiffness: () N/m, K_h of model (a); damping: () N s/m, D_h.
     optimal: () in [0, 1], blend between (a) (0) and the optimal input (b) (1).
     pulse_start, pulse_end: (M,) s, perturbation intervals; pulse_force: (M, 3) N, world.
@@ -43,6 +45,7 @@ class HumanParams(NamedTuple):
   path_start: jax.Array
   path_end: jax.Array
   peak_height: jax.Array
+  lateral: jax.Array
   stiffness: jax.Array
   damping: jax.Array
   optimal: jax.Array
@@ -52,22 +55,24 @@ class HumanParams(NamedTuple):
 
 
 def make_human(duration: float, *, peak_height: float = 0.12, stiffness: float = 300.0,
-               damping: float = 40.0, optimal: float = 0.0, pulses=(), dtype=jnp.float32
-               ) -> HumanParams:
+               damping: float = 40.0, optimal: float = 0.0, pulses=(), lateral: float = 0.0,
+               dtype=jnp.float32) -> HumanParams:
   """A partner for a task of `duration` s with the demonstrations' default timing.
 
   Grasp at 25 % of the duration, carry from 30 % to 70 %, release at 78 %.
 
   Args:
-    pulses: sequence of (start s, end s, (3,) force N) perturbations (model (c)).
+    pulses: sequence of (start s, end s, (d,) force N) perturbations (model (c)); d = 3,
+      or the length of the given forces.
+    lateral: m, the plan's sideways excursion at mid-carry (`HumanParams.lateral`).
   """
   f = lambda v: jnp.asarray(v, dtype)
   starts = f([p[0] for p in pulses]) if pulses else jnp.zeros((0,), dtype)
   ends = f([p[1] for p in pulses]) if pulses else jnp.zeros((0,), dtype)
   forces = f([p[2] for p in pulses]) if pulses else jnp.zeros((0, 3), dtype)
   return HumanParams(f(0.25 * duration), f(0.78 * duration), f(0.06 * duration),
-                     f(0.30 * duration), f(0.70 * duration), f(peak_height), f(stiffness),
-                     f(damping), f(optimal), starts, ends, forces)
+                     f(0.30 * duration), f(0.70 * duration), f(peak_height), f(lateral),
+                     f(stiffness), f(damping), f(optimal), starts, ends, forces)
 
 
 def sample_humans(key: jax.Array, n: int, duration: float, *, height=(0.08, 0.16),
@@ -87,12 +92,13 @@ def sample_humans(key: jax.Array, n: int, duration: float, *, height=(0.08, 0.16
 
 def partners_following(key: jax.Array, carry_start, carry_end, heights, duration: float, *,
                        reach: float, lag=(-0.01, 0.04), height_noise: float = 0.01,
-                       **kwargs) -> HumanParams:
+                       lateral_noise: float = 0.0, **kwargs) -> HumanParams:
   """B partners who carry along with a given plan, as the demonstrations' partners do.
 
   Each partner's own plan follows the leader's carry (`carry_start`, `carry_end`, s; peak
   `heights`, m) with a timing lag uniform in `lag` (fraction of the duration, the same
-  for start and end) and a peak height off by `height_noise * reach` (m, Gaussian std):
+  for start and end), a peak height off by `height_noise * reach` (m, Gaussian std) and a
+  lateral excursion of `lateral_noise` m (Gaussian std, world y; 0 by default):
   the partners of the simulated demonstrations follow the teacher so (`sims.demos`), and
   in a reproduction they follow the learned reference (`reference_height`). Other fields
   as `sample_humans(key, B, duration, **kwargs)`.
@@ -104,9 +110,10 @@ def partners_following(key: jax.Array, carry_start, carry_end, heights, duration
   k_lag, k_h = jax.random.split(jax.random.fold_in(key, 1))
   shift = duration * jax.random.uniform(k_lag, (n,), dtype, lag[0], lag[1])
   noise = height_noise * reach * jax.random.normal(k_h, (n,), dtype)
+  side = lateral_noise * jax.random.normal(jax.random.fold_in(k_h, 1), (n,), dtype)
   return base._replace(path_start=jnp.asarray(carry_start, dtype) + shift,
                        path_end=jnp.asarray(carry_end, dtype) + shift,
-                       peak_height=jnp.asarray(heights, dtype) + noise)
+                       peak_height=jnp.asarray(heights, dtype) + noise, lateral=side)
 
 
 def reference_height(reference, start_pos, target_pos):
@@ -129,8 +136,9 @@ def check_human(human: HumanParams) -> None:
   nd = _validate.check_ndim("human.grasp_time", human.grasp_time, (0, 1), "() or (B,)")
   lead = tuple(human.grasp_time.shape) if nd else ()
   m = human.pulse_start.shape[-1] if human.pulse_start.ndim else -1
+  d = human.pulse_force.shape[-1] if human.pulse_force.ndim >= 2 else 3
   for name, value in human._asdict().items():
-    want = {"pulse_start": (m,), "pulse_end": (m,), "pulse_force": (m, 3)}.get(name, ())
+    want = {"pulse_start": (m,), "pulse_end": (m,), "pulse_force": (m, d)}.get(name, ())
     _validate.check_shape(f"human.{name}", value, lead + want)
     _validate.check_finite(f"human.{name}", value)
 
@@ -142,19 +150,24 @@ def min_jerk(s: jax.Array) -> jax.Array:
 
 
 def bell_path(t: jax.Array, t0: jax.Array, t1: jax.Array, p0: jax.Array, p1: jax.Array,
-              height: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """Position and velocity (3,) at time t on the bell-shaped path p0 -> p1 over [t0, t1].
+              height: jax.Array, lateral=0.0) -> tuple[jax.Array, jax.Array]:
+  """Position and velocity (d,) at time t on the bell-shaped path p0 -> p1 over [t0, t1].
 
-  `p(t) = p0 + (p1 - p0) s + e_z height sin(pi s)^2` with `s = min_jerk((t - t0)/(t1 - t0))`.
+  `p(t) = p0 + (p1 - p0) s + (e_z height + e_y lateral) sin(pi s)^2` with
+  `s = min_jerk((t - t0)/(t1 - t0))`; e_z is the last axis (the vertical: z in 3-D, x2 of a
+  planar task), e_y the second of three (a planar task has no lateral axis: `lateral` unused).
   """
   dur = jnp.maximum(t1 - t0, 1e-6)
   tau = jnp.clip((t - t0) / dur, 0.0, 1.0)
   s = min_jerk(tau)
   sd = 30.0 * tau * tau * (1.0 - tau) ** 2 / dur
-  ez = jnp.zeros(3, p0.dtype).at[2].set(1.0)
+  d = p0.shape[-1]
+  up = jnp.zeros(d, p0.dtype).at[d - 1].set(height)
+  if d == 3:
+    up = up.at[1].set(lateral)
   bump = jnp.sin(jnp.pi * s) ** 2
   dbump = 2.0 * jnp.pi * jnp.sin(jnp.pi * s) * jnp.cos(jnp.pi * s)
-  return (p0 + (p1 - p0) * s + ez * height * bump, ((p1 - p0) + ez * height * dbump) * sd)
+  return (p0 + (p1 - p0) * s + up * bump, ((p1 - p0) + up * dbump) * sd)
 
 
 def engagement(h: HumanParams, t: jax.Array) -> jax.Array:
@@ -197,8 +210,8 @@ def partner_goal(target_pos, grip, p_handle, x_ee, *, keep_orientation: bool):
 
 
 def path_force(h: HumanParams, t, p_handle, v_handle, p0, p1) -> jax.Array:
-  """Model (a): (3,) impedance force toward the plan from handle position p0 to p1."""
-  p, v = bell_path(t, h.path_start, h.path_end, p0, p1, h.peak_height)
+  """Model (a): (d,) impedance force toward the plan from handle position p0 to p1."""
+  p, v = bell_path(t, h.path_start, h.path_end, p0, p1, h.peak_height, h.lateral)
   return h.stiffness * (p - p_handle) + h.damping * (v - v_handle)
 
 
@@ -208,12 +221,12 @@ def optimal_rate(human_gain, human_feedforward, zeta, reference) -> jax.Array:
 
 
 def pulse_force(h: HumanParams, t) -> jax.Array:
-  """Model (c): (3,) sum of the pulses active at t."""
+  """Model (c): (d,) sum of the pulses active at t."""
   on = (t >= h.pulse_start) & (t < h.pulse_end)
   return jnp.sum(jnp.where(on[:, None], h.pulse_force, 0.0), axis=0)
 
 
 def applied_force(h: HumanParams, t, f_a, f_b) -> jax.Array:
-  """(3,) force at the handle: engaged(t) ((1 - w) f_a + w f_b + pulses)."""
+  """(d,) force at the handle: engaged(t) ((1 - w) f_a + w f_b + pulses)."""
   mix = (1.0 - h.optimal) * f_a + h.optimal * f_b + pulse_force(h, t)
   return engagement(h, t) * mix
