@@ -56,20 +56,20 @@ class HumanParams(NamedTuple):
 
 def make_human(duration: float, *, peak_height: float = 0.12, stiffness: float = 300.0,
                damping: float = 40.0, optimal: float = 0.0, pulses=(), lateral: float = 0.0,
-               dtype=jnp.float32) -> HumanParams:
+               dim: int = 3, dtype=jnp.float32) -> HumanParams:
   """A partner for a task of `duration` s with the demonstrations' default timing.
 
   Grasp at 25 % of the duration, carry from 30 % to 70 %, release at 78 %.
 
   Args:
-    pulses: sequence of (start s, end s, (d,) force N) perturbations (model (c)); d = 3,
-      or the length of the given forces.
+    pulses: sequence of (start s, end s, (dim,) force N) perturbations (model (c)).
+    dim: d, the task's spatial dimension (3; 2 for a planar task).
     lateral: m, the plan's sideways excursion at mid-carry (`HumanParams.lateral`).
   """
   f = lambda v: jnp.asarray(v, dtype)
   starts = f([p[0] for p in pulses]) if pulses else jnp.zeros((0,), dtype)
   ends = f([p[1] for p in pulses]) if pulses else jnp.zeros((0,), dtype)
-  forces = f([p[2] for p in pulses]) if pulses else jnp.zeros((0, 3), dtype)
+  forces = f([p[2] for p in pulses]) if pulses else jnp.zeros((0, dim), dtype)
   return HumanParams(f(0.25 * duration), f(0.78 * duration), f(0.06 * duration),
                      f(0.30 * duration), f(0.70 * duration), f(peak_height), f(lateral),
                      f(stiffness), f(damping), f(optimal), starts, ends, forces)
@@ -117,18 +117,19 @@ def partners_following(key: jax.Array, carry_start, carry_end, heights, duration
 
 
 def reference_height(reference, start_pos, target_pos):
-  """(B,) m: the peak height of paths (B, T, >= 3) above the straight line start -> target.
+  """(B,) m: the peak height of paths (B, T, >= d) above the straight line start -> target
+  (start_pos, target_pos (B, d); the height is along the last axis: z, or x2 of a planar task).
 
   Measured at the same progress along the line (the projection on it), over the part of
   the path between the two; numpy (host side).
   """
-  x = np.asarray(reference, np.float64)[..., :3]
   xs, xt = np.asarray(start_pos, np.float64), np.asarray(target_pos, np.float64)
+  x = np.asarray(reference, np.float64)[..., :xs.shape[-1]]
   d = xt - xs
   s = np.einsum("btk,bk->bt", x - xs[:, None], d) / np.sum(d * d, axis=-1)[:, None]
-  line_z = xs[:, None, 2] + s * d[:, None, 2]
+  line_z = xs[:, None, -1] + s * d[:, None, -1]
   inside = (s > 0.0) & (s < 1.0)
-  return np.max(np.where(inside, x[..., 2] - line_z, 0.0), axis=-1)
+  return np.max(np.where(inside, x[..., -1] - line_z, 0.0), axis=-1)
 
 
 def check_human(human: HumanParams) -> None:
