@@ -14,6 +14,9 @@ Each claim is a ratio whose value above 1 means the claim holds on one reproduct
   one along x3; the peak deviation from the unperturbed run along the pushed axis:
     fig7_mid_deviation_x3_over_x1 = peak |dev_3| (push along x3) / peak |dev_1| (push x1).
 
+Planar tasks (d = 2, D = 7): x2 is the vertical, so the claims read with x2 in the place of
+"x2, x3" (Fig. 6) and of x3 (Fig. 7, pushes along x1 and x2); the names stay the paper's.
+
 Resolution. Every numerator and denominator is floored at a stated resolution before the
 ratio is taken, so a quantity too small to mean anything cannot make a ratio explode:
   - deviations: `DEVIATION_RESOLUTION` = 1 mm (a deviation below 1 mm counts as 1 mm). When
@@ -85,7 +88,7 @@ def stiffness_figures(times: np.ndarray, stiffness: np.ndarray, phase: float = 0
 
   Args:
     times: (T,) time of each step.
-    stiffness: (..., T, 3, 3) `K^P_t` (any leading batch shape).
+    stiffness: (..., T, d, d) `K^P_t` (any leading batch shape; d = 3, or 2: x2 for x2, x3).
     phase: length of the beginning / end / carrying windows, fraction of the duration.
     resolution: 1/s^2, floor of each phase-averaged diagonal.
 
@@ -96,8 +99,8 @@ def stiffness_figures(times: np.ndarray, stiffness: np.ndarray, phase: float = 0
   mean = lambda a, b: kp[..., _window(times, a, b), :].mean(-2)  # noqa: E731
   begin, end = mean(0.0, phase), mean(1.0 - phase, 1.0)
   carry = mean(0.5 - phase / 2, 0.5 + phase / 2)
-  lo = lambda k: np.minimum(k[..., 1], k[..., 2])  # noqa: E731
-  hi = lambda k: np.maximum(k[..., 1], k[..., 2])  # noqa: E731
+  lo = lambda k: np.min(k[..., 1:], axis=-1)  # noqa: E731
+  hi = lambda k: np.max(k[..., 1:], axis=-1)  # noqa: E731
   return {
       "fig6_begin_x2x3_over_x1": floored_ratio(lo(begin), begin[..., 0], resolution),
       "fig6_end_x2x3_over_x1": floored_ratio(lo(end), end[..., 0], resolution),
@@ -110,17 +113,21 @@ def deviation_figures(deviations: dict[int, np.ndarray],
   """Fig. 7 figure of a batch of pushed reproductions.
 
   Args:
-    deviations: pushed axis (1-based) -> (..., T, 3) deviation of that run from the
-      unperturbed one, m. Without both axes 1 and 3 there is nothing to measure ({}).
+    deviations: pushed axis (1-based) -> (..., T, d) deviation of that run from the
+      unperturbed one, m. Without both axes 1 and d (the vertical: 3, or 2 for a planar
+      task) there is nothing to measure ({}).
     resolution: m, floor of each peak deviation.
 
   Returns:
     {"fig7_mid_deviation_x3_over_x1": (...) ratios} or {}.
   """
-  if 1 not in deviations or 3 not in deviations:
+  if 1 not in deviations:
+    return {}
+  up = np.shape(deviations[1])[-1]
+  if up not in deviations:
     return {}
   return {"fig7_mid_deviation_x3_over_x1": floored_ratio(
-      peak_deviation(deviations[3], 3), peak_deviation(deviations[1], 1), resolution)}
+      peak_deviation(deviations[up], up), peak_deviation(deviations[1], 1), resolution)}
 
 
 def stiffness_checks(times: np.ndarray, stiffness: np.ndarray, phase: float = 0.15,
@@ -131,13 +138,13 @@ def stiffness_checks(times: np.ndarray, stiffness: np.ndarray, phase: float = 0.
 
 
 def peak_deviation(deviation: np.ndarray, axis: int) -> np.ndarray:
-  """Peak |deviation| (..., T, 3) along a 1-based axis: (...)."""
+  """Peak |deviation| (..., T, d) along a 1-based axis: (...)."""
   return np.max(np.abs(np.asarray(deviation, np.float64)[..., axis - 1]), axis=-1)
 
 
 def perturbation_checks(deviations: dict[int, np.ndarray],
                         resolution: float = DEVIATION_RESOLUTION) -> dict:
-  """Fig. 7 check of one reproduction (deviations (T, 3) per pushed axis); {} without both."""
+  """Fig. 7 check of one reproduction (deviations (T, d) per pushed axis); {} without both."""
   return {k: _check(v) for k, v in deviation_figures(deviations, resolution).items()}
 
 

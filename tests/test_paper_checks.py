@@ -99,3 +99,16 @@ def test_summarize_counts_failed_reproductions_and_describes_in_words():
   (line,) = pc.describe(s)
   assert line.startswith("[HOLDS] Fig. 7: pushed mid-task") and "4 of 4" in line
   assert "95 % CI" in line
+
+
+def test_planar_figures_read_x2_as_the_vertical():
+  times = np.linspace(0.0, 10.0, 101)
+  u = times / times[-1]
+  k = np.where(((u <= 0.15) | (u >= 0.85))[:, None], [2.0, 6.0], [40.0, 5.0])
+  figs = pc.stiffness_figures(times, np.einsum("ti,ij->tij", k, np.eye(2)))
+  assert figs["fig6_begin_x2x3_over_x1"] == pytest.approx(3.0)
+  assert figs["fig6_carry_x1_over_x2x3"] == pytest.approx(8.0)
+  dev = {1: np.zeros((50, 2)), 2: np.zeros((50, 2))}
+  dev[1][20, 0], dev[2][25, 1] = 2e-3, -8e-3
+  assert pc.deviation_figures(dev)["fig7_mid_deviation_x3_over_x1"] == pytest.approx(4.0)
+  assert pc.deviation_figures({1: dev[1], 3: dev[2]}) == {}
