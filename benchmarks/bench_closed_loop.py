@@ -31,7 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from experiments import config as config_lib, record, reproduce  # noqa: E402
+from experiments import config as config_lib, pipeline, record, reproduce  # noqa: E402
 from experiments.progress import Progress  # noqa: E402
 
 # Each fix of the closed loop, undone one at a time (config overrides).
@@ -50,7 +50,8 @@ def run_one(name: str, overrides: tuple, seed: int, frames: int) -> dict:
                       "record.enabled=false", "perturbation.enabled=false")
   config, _ = config_lib.load(name, sets)
   with tempfile.TemporaryDirectory() as out:
-    return reproduce.run(config, Path(out), record.Tee([]), Progress(quiet=True))
+    return reproduce.run(pipeline.resolve(config), Path(out), record.Tee([]),
+                         Progress(quiet=True))
 
 
 def _mean(runs, key):

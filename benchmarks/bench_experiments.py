@@ -37,39 +37,37 @@ SMALL = {
 
 
 def run_config(name: str, overrides: tuple[str, ...], out: Path) -> tuple[dict, float]:
-  """Runs a config through the CLI's runner; returns (metrics, wall seconds incl. compile)."""
-  from experiments.__main__ import _parser, run
-  argv = ["run", name, "--out", str(out), "--quiet"]
-  for o in overrides + ("record.enabled=false",):
-    argv += ["--set", o]
+  """Runs a config through `experiments.run`; returns (metrics, wall seconds incl. compile)."""
+  import experiments
   t0 = time.perf_counter()
-  metrics = run(_parser().parse_args(argv))
+  metrics = experiments.run(name, overrides + ("record.enabled=false",), out)
   return metrics, time.perf_counter() - t0
 
 
 def rollout_baseline(name: str, overrides: tuple[str, ...], batch: int, repeats: int = 3):
   """Rollouts/s of the bare vmapped MJX rollout (fixed nominal gains) at `batch`."""
-  import experiments
-  from experiments import config as config_lib, data, reproduce, simulate
+  import sims
+  from experiments import config as config_lib, pipeline, simulate
 
   config, _ = config_lib.load(name, overrides)
-  ks = reproduce.keys(config.experiment.seed)
-  demos = data.load_demos(config, ks["demos"])
-  _, model, _, _ = reproduce.learn(config, demos, ks["init"])
-  origins, rotations = reproduce.new_frames(ks["frames"], *demos.frame_poses(), batch,
-                                            config.rollout.frame_jitter,
-                                            config.rollout.angle_jitter)
-  times = reproduce.control_times(demos, config.rollout.control_dt)
-  _, _, gains = reproduce.controllers(config, model, times, origins[:1], rotations[:1])
-  dtype = jnp.dtype(config.experiment.dtype)
+  ctx = pipeline.resolve(config)
+  demos = pipeline.demonstrations(ctx)
+  _, model, _, _ = pipeline.learn(config, demos, ctx.keys["init"])
+  origins, rotations = pipeline.new_frames(ctx.keys["frames"], *demos.frame_poses(), batch,
+                                           config.rollout.frame_jitter,
+                                           config.rollout.angle_jitter, sm=ctx.env.sm)
+  times = pipeline.control_times(demos, config.rollout.control_dt)
+  ev = pipeline.Evaluator.from_config(config, times, ctx.env)
+  _, _, gains = pipeline.controllers(config, ev, model, origins[:1], rotations[:1])
+  dtype = ctx.dtype
   g = jax.tree.map(lambda a: jnp.repeat(a, batch, axis=0), gains)._replace(
       riccati=None, converged=None)
-  env = simulate.make_env(config)
-  task = simulate.tasks(origins[1:], rotations[1:], dtype)
-  human, _ = simulate.humans(config, ks["rollouts"], batch, float(times[-1]), dtype)
+  env = ctx.env
+  task = pipeline.tasks(origins[1:], rotations[1:], dtype)
+  human, _ = simulate.humans(config, ctx.keys["rollouts"], batch, float(times[-1]), dtype)
   human = jax.tree.map(lambda a: a[:batch], human)
-  keys = jax.random.split(ks["rollouts"], batch)
-  fn = experiments.jit(simulate._rollouts)
+  keys = jax.random.split(ctx.keys["rollouts"], batch)
+  fn = lambda *args: sims.rollout_batch(*args)  # noqa: E731  (jit(vmap), checked inputs)
   jax.block_until_ready(fn(env, g, task, human, keys))  # compile
   best = np.inf
   for _ in range(repeats):

@@ -1,7 +1,7 @@
 """Rollouts per second on 1, 2, 4 (and 8) devices of one host, in one run: strong scaling.
 
 The per-rollout pipeline of the sweeps and tuning (product -> GMR -> CARE gains -> MJX
-rollout, `experiments.sweep.Evaluator.metrics`) on a fixed batch of B rollouts with
+rollout, `experiments.pipeline.Evaluator.metrics`) on a fixed batch of B rollouts with
 randomized frames, sharded with `experiments.sharding.sharded_vmap` over the first n devices,
 for every n in 1, 2, 4, 8 that the machine has. Each n is compiled once and timed after (the
 median of `--repeats` runs). Scaling efficiency = rate(n) / (n rate(1)), rate(1) being the
@@ -48,7 +48,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments import config as config_lib, data as data_lib, reproduce, tune  # noqa: E402
+from experiments import config as config_lib, data as data_lib, pipeline, tune  # noqa: E402
 
 
 def main() -> None:
@@ -58,9 +58,9 @@ def main() -> None:
   if config.experiment.dtype == "float64":
     jax.config.update("jax_enable_x64", True)
   dtype = jnp.dtype(config.experiment.dtype)
-  ks = reproduce.keys(config.experiment.seed)
+  ks = pipeline.keys(config.experiment.seed)
   demos = data_lib.load_demos(config, ks["demos"])
-  _, model, _, _ = reproduce.learn(config, demos, ks["init"])
+  _, model, _, _ = pipeline.learn(config, demos, ks["init"])
   times, batch, _, _, _ = tune.prepare(config, demos)
   ev, _ = tune.cached_tuner(config, tuple(float(x) for x in times), 1)
   cost = tune.PAPER_R * jnp.eye(6, dtype=dtype)

@@ -32,8 +32,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments import config as config_lib, data as data_lib, progress, record  # noqa: E402
-from experiments import reproduce, sweep, tune  # noqa: E402
+from experiments import config as config_lib, pipeline, progress, record  # noqa: E402
+from experiments import sweep, tune  # noqa: E402
 
 SMOKE_COMMON = ("rollout.robot=arm3", "demos.n_demos=3", "demos.n_steps=40",
                 "demos.duration=1.0", "rollout.physics_dt=0.01", "rollout.control_dt=0.05",
@@ -68,7 +68,7 @@ def bench_sweep(args) -> list[tuple]:
     jax.config.update("jax_enable_x64", True)
   out = tempfile.mkdtemp(prefix="bench-sweep-")
   t0 = time.perf_counter()
-  m = sweep.run(config, out, *_quiet())
+  m = sweep.run(pipeline.resolve(config), out, *_quiet())
   wall = time.perf_counter() - t0
   rows = [("sweep: grid points x rollouts", f"{m['n_grid_points']} x "
            f"{m['n_rollouts_per_point']} = {m['n_rollouts_total']}", "", ""),
@@ -89,21 +89,20 @@ def bench_sweep(args) -> list[tuple]:
 
 def _per_point_rate(config, n_points: int) -> float:
   """Rollouts/s of a loop over grid points, one compiled single-point program, after compile."""
-  dtype = jnp.dtype(config.experiment.dtype)
-  demos = data_lib.load_demos(config, reproduce.keys(config.experiment.seed)["demos"])
-  grid, times, origins, rotations, humans, keys = sweep.prepare(config, demos)
+  ctx = pipeline.resolve(config)
+  demos = pipeline.demonstrations(ctx)
+  grid, times, origins, rotations, humans, keys = sweep.prepare(ctx, demos)
+  ev = pipeline.Evaluator.from_config(config, times, ctx.env)
   program = sweep.make_program(
-      _evaluator(config, times), n_devices=config.sweep.n_devices,
+      ev, n_devices=pipeline.check_devices(config.sweep.n_devices, "sweep.n_devices"),
       k_max=int(grid.k_values.max()), max_iter=config.model.max_iter,
       chunk_size=config.sweep.chunk_size or None)
-  X = tpgmm_jax.to_frames(*(jnp.asarray(a, dtype) for a in (demos.data, demos.A, demos.b)))
-  key = reproduce.keys(config.experiment.seed)["init"]
+  full = sweep.arguments(ctx, demos, grid, origins, rotations, humans, keys)
 
-  def point(g):
-    return (key, X, jnp.asarray(config.model.reg, dtype), jnp.asarray(config.model.tol, dtype),
-            jnp.asarray(grid.k_values[grid.k_index[g]:grid.k_index[g] + 1]),
-            jnp.zeros(1, int), jnp.asarray(grid.cost[g:g + 1], dtype), origins, rotations,
-            humans, keys)
+  def point(g):  # the full arguments with the grid reduced to point g (K and R)
+    k = grid.k_values[grid.k_index[g]:grid.k_index[g] + 1]
+    return full[:4] + (jnp.asarray(k), jnp.zeros(1, int),
+                       jnp.asarray(grid.cost[g:g + 1], ctx.dtype)) + full[7:]
 
   n_points = min(n_points, len(grid.r))
   jax.block_until_ready(program(*point(0)))  # compile
@@ -111,10 +110,6 @@ def _per_point_rate(config, n_points: int) -> float:
   for g in range(n_points):
     jax.block_until_ready(program(*point(g)))
   return n_points * config.sweep.n_rollouts / (time.perf_counter() - t0)
-
-
-def _evaluator(config, times):
-  return sweep.Evaluator.from_config(config, times)
 
 
 def bench_tune(args) -> list[tuple]:

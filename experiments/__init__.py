@@ -1,13 +1,19 @@
 """Experiments: TOML configs that put `tpgmm_jax` and `sims` together (Rozo et al., 2015).
 
-Run one with `python -m experiments run CONFIG` (see `experiments.__main__`). Each experiment
-kind is a function `run(config, out_dir, recorder, progress) -> metrics dict`, registered in
+Run one with `python -m experiments run CONFIG` (see `experiments.__main__`) or, from Python,
+`experiments.run(config_or_path, overrides=..., out=None) -> metrics dict`
+(`experiments.api`). The experiment kinds are peers over one shared pipeline
+(`experiments.pipeline`: keys, demonstrations, learning, control times, new frames, the cost
+matrix, the Evaluator, partners, the input checks); each is a function
+`run(ctx, out_dir, recorder, progress) -> metrics dict`, registered in
 `experiments.config.KINDS`: quickstart / paper -> `experiments.reproduce.run`,
-sweep -> `experiments.sweep.run`, tune -> `experiments.tune.run`. Rerun is imported only by
-`experiments.record`, matplotlib only by `experiments.figures`.
+sweep -> `experiments.sweep.run`, tune -> `experiments.tune.run`; no kind imports another.
+Rerun is imported only by `experiments.record`, matplotlib only by `experiments.figures`.
 """
 
 import functools
+
+from experiments.api import run  # noqa: F401
 
 # XLA CPU/GPU options that trade run time for compile time: for tiny runs (quickstart, tests)
 # where compiling dominates. `experiment.fast_compile` in a config turns them on.

@@ -55,7 +55,7 @@ class DemosConfig:
   path: str = opt("", "npz file with data (N, T, D), A, b (source = npz); relative paths are "
                   "relative to the config file")
   n_demos: int = opt(5, "N, number of demonstrations (source = sim)", lo=1)
-  n_steps: int = opt(200, "T, samples recorded per demonstration (source = sim)", lo=2)
+  n_steps: int = opt(200, "T, samples recorded per demonstration (source = sim)", lo=5)
   duration: float = opt(10.0, "length of one demonstration, s (source = sim)", lo=0.0,
                         lo_open=True)
 
@@ -70,6 +70,9 @@ class ModelConfig:
   init: str = opt("time_slices", "EM initialization: time_slices (K equal bins of time) | "
                   "kmeans (k-means in the frames, the paper's; see README)",
                   choices=("time_slices", "kmeans"))
+  path: str = opt("", "a saved model.npz (a run folder's) to reuse instead of learning: its "
+                  "demonstrations, TP-GMM and fit are loaded and EM is skipped (n_components "
+                  "and the EM keys are then unused); '' learns")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,6 +157,9 @@ class SweepConfig:
   n_rollouts: int = opt(4096, "rollouts per grid point, randomized frames", lo=1)
   confidence: float = opt(0.95, "level of the confidence intervals in sweep.csv", lo=0.0,
                           hi=1.0, lo_open=True)
+  min_finite_fraction: float = opt(0.9, "a grid point is ranked (eligible as best) only when "
+                                   "at least this fraction of its rollouts is valid (stable, "
+                                   "started where asked)", lo=0.0, hi=1.0)
   n_devices: int = opt(0, "devices to shard over; 0 = all of the machine", lo=0)
   chunk_size: int = opt(4096, "rollouts vmapped at once per device (bounds memory); 0 = all "
                         "of a device's share at once", lo=0)
@@ -194,16 +200,18 @@ _COMMON = ("experiment", "demos", "model", "control", "rollout", "record")
 
 @dataclasses.dataclass(frozen=True)
 class Kind:
-  """An experiment kind: `run` as 'module:function', and the config sections it reads."""
+  """An experiment kind: `run` as 'module:function', the config sections it reads, and
+  whether `run` takes the resolved `experiments.pipeline.Context` (else the Config)."""
   run: str
   sections: tuple[str, ...]
+  takes_context: bool = True
 
 
 KINDS = {
     "quickstart": Kind("experiments.reproduce:run", _COMMON + ("perturbation",)),
     "paper": Kind("experiments.reproduce:run", _COMMON + ("perturbation",)),
     "sweep": Kind("experiments.sweep:run", _COMMON + ("sweep",)),
-    "tune": Kind("experiments.tune:run", _COMMON + ("tune",)),
+    "tune": Kind("experiments.tune:run", _COMMON + ("tune",), takes_context=False),
 }
 
 
@@ -287,6 +295,8 @@ def _check_consistency(config: Config) -> Config:
   """Cross-key checks, after each key was checked on its own."""
   if config.demos.source == "npz" and not config.demos.path:
     raise ConfigError("demos.path: required when demos.source = 'npz'")
+  if config.model.path and config.experiment.kind == "sweep":
+    raise ConfigError("model.path: not used by sweeps (they fit every K of sweep.n_components)")
   if config.rollout.control_dt < config.rollout.physics_dt:
     raise ConfigError(f"rollout.control_dt: expected >= rollout.physics_dt = "
                       f"{config.rollout.physics_dt}, got {config.rollout.control_dt}")
@@ -346,20 +356,24 @@ def _coerce(key: str, text: str, tp):
     raise ConfigError(f"{key}: cannot read {text!r} as {_article(_type_name(tp))}") from None
 
 
+PATH_KEYS = ("demos", "model")  # sections whose `path` key names a file
+
+
 def load(name_or_path: str, overrides: tuple[str, ...] = ()) -> tuple[Config, str]:
   """Reads, overrides and validates a config. Returns (config, config name).
 
-  Relative `demos.path` in a file is resolved against the file's folder; in an override,
-  against the working directory.
+  Relative `demos.path` / `model.path` in a file are resolved against the file's folder; in
+  an override, against the working directory.
   """
   path = resolve_path(name_or_path)
   try:
     raw = tomllib.loads(path.read_text())
   except tomllib.TOMLDecodeError as e:
     raise ConfigError(f"config {path}: invalid TOML: {e}") from None
-  demos = raw.get("demos")
-  if isinstance(demos, dict) and isinstance(demos.get("path"), str) and demos["path"]:
-    demos["path"] = str((path.parent / demos["path"]).resolve())
+  for section in PATH_KEYS:
+    table = raw.get(section)
+    if isinstance(table, dict) and isinstance(table.get("path"), str) and table["path"]:
+      table["path"] = str((path.parent / table["path"]).resolve())
   types = _section_types(Config)
   for text in overrides:
     section, key, value = parse_override(text)
@@ -372,9 +386,20 @@ def load(name_or_path: str, overrides: tuple[str, ...] = ()) -> tuple[Config, st
     if not isinstance(table, dict):
       raise ConfigError(f"{section}: expected a table [{section}]")
     table[key] = _coerce(f"{section}.{key}", value, hints[key])
-    if (section, key) == ("demos", "path") and table[key]:
+    if section in PATH_KEYS and key == "path" and table[key]:
       table[key] = str(Path(table[key]).resolve())
   return from_dict(raw), path.stem
+
+
+def override(config: Config, overrides: tuple[str, ...] = ()) -> Config:
+  """A Config with `--set`-style overrides applied (validated as `load` does)."""
+  if not overrides:
+    return config
+  import tempfile
+  with tempfile.TemporaryDirectory() as tmp:
+    path = Path(tmp) / "config.toml"
+    write_toml(config, path)
+    return load(str(path), tuple(overrides))[0]
 
 
 def _toml_value(value) -> str:

@@ -13,6 +13,8 @@ import numpy as np
 
 from experiments.config import Config, ConfigError
 
+MIN_STEPS = 5  # a demonstration of fewer samples is rejected (no trajectory to learn)
+
 
 @dataclasses.dataclass(frozen=True)
 class Demos:
@@ -61,8 +63,8 @@ def validate(data, A, b, key: str = "demos.path") -> Demos:
   if data.ndim != 3:
     _fail(key, f"'data' must be (N, T, D), got shape {data.shape}")
   n, t, dim = data.shape
-  if n < 1 or t < 2:
-    _fail(key, f"'data' needs N >= 1 demos of T >= 2 steps, got shape {data.shape}")
+  if n < 1 or t < MIN_STEPS:
+    _fail(key, f"'data' needs N >= 1 demos of T >= {MIN_STEPS} steps, got shape {data.shape}")
   if dim < 4 or (dim - 1) % 3:
     _fail(key, f"'data' last dimension D must be 1 + 3 d ([t; x; xd; f]), got D = {dim}")
   if A.ndim not in (4, 5) or A.shape[:1] != (n,) or A.shape[-2:] != (dim, dim) or (
@@ -78,6 +80,10 @@ def validate(data, A, b, key: str = "demos.path") -> Demos:
       _fail(key, f"'{name}' has {np.size(arr) - np.isfinite(arr).sum()} non-finite values")
   if np.any(np.diff(data[..., 0], axis=1) < 0):
     _fail(key, "'data[..., 0]' (time) must be non-decreasing along T")
+  span = data[:, -1, 0] - data[:, 0, 0]
+  if np.any(span <= 0):
+    _fail(key, f"'data[..., 0]' (time) is constant in demonstration {int(np.argmax(span <= 0))} "
+          f"(the first column must be the time, s)")
   cond = np.linalg.cond(A.reshape(-1, dim, dim))
   if not np.all(cond < 1e12):
     _fail(key, f"'A' has singular frames (condition number {np.max(cond):.3g})")
@@ -103,17 +109,16 @@ def from_npz(path: str) -> Demos:
   return dataclasses.replace(demos, source=str(file))
 
 
-def from_sim(config: Config, key) -> Demos:
-  """Runs the simulated teacher (`sims.demos.generate_demos`) with the config's sizes.
+def from_sim(config: Config, key, env) -> Demos:
+  """Runs the simulated teacher (`sims.demos.generate_demos`) on `env` (a `sims.Env`) with
+  the config's sizes.
 
   Demonstrations that went unstable in the simulation are dropped (counted in
   `extra["n_unstable"]`); none left is an error.
   """
   import experiments
-  from experiments import simulate
   from sims import demos as sim_demos
 
-  env = simulate.make_env(config)
   c = config.demos
   options = dict(experiments.FAST_COMPILE_OPTIONS) if config.experiment.fast_compile else None
   try:
@@ -130,8 +135,13 @@ def from_sim(config: Config, key) -> Demos:
   return dataclasses.replace(demos, source="sim", extra=extra)
 
 
-def load_demos(config: Config, key) -> Demos:
-  """The demonstrations the config asks for; `key` (a PRNG key) seeds the simulated teacher."""
+def load_demos(config: Config, key, env=None) -> Demos:
+  """The demonstrations the config asks for; `key` (a PRNG key) seeds the simulated teacher
+  on `env` (the run's `sims.Env`; default: `pipeline.make_env(config)`, for callers without
+  a Context)."""
   if config.demos.source == "npz":
     return from_npz(config.demos.path)
-  return from_sim(config, key)
+  if env is None:
+    from experiments import pipeline
+    env = pipeline.make_env(config)
+  return from_sim(config, key, env)

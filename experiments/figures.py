@@ -17,6 +17,7 @@ from matplotlib.patches import Ellipse  # noqa: E402
 
 AXES = ("x1", "x2", "x3")
 PLANE = (0, 2)  # (x1, x3)
+FRAME_NAMES = ("start", "target")  # task frames j = 0, 1 (as `experiments.record`)
 
 
 def _ellipse(ax, mean, cov, color, n_sigma=2.0):
@@ -65,6 +66,7 @@ class FigureRecorder:
     self.store["rollouts"].append((name, np.asarray(positions)[:n_sample]))
 
   def perturbation(self, name, times, deviation, force, positions=None):
+    """`force` (T, 3): the perturbation pulse applied, N (drawn in the lower panel)."""
     self.store["perturbations"].append((name, np.asarray(times), np.asarray(deviation),
                                         np.asarray(force)))
 
@@ -87,7 +89,8 @@ class FigureRecorder:
         ax.plot(demo[:, 1 + PLANE[0]], demo[:, 1 + PLANE[1]], color="0.4", lw=0.8)
       for k in range(len(means)):
         _ellipse(ax, means[k, j, 1:4], covs[k, j, 1:4, 1:4], colors[k])
-      _plane(ax, f"Fig. 3: demonstrations and TP-GMM in frame {j + 1}")
+      name = FRAME_NAMES[j] if j < len(FRAME_NAMES) else f"frame {j + 1}"
+      _plane(ax, f"Fig. 3: demonstrations and TP-GMM in the {name} frame")
     self._save(fig, "fig3_frames.png")
 
   def _fig4(self):
@@ -113,11 +116,13 @@ class FigureRecorder:
       for k in range(len(means)):
         _ellipse(ax, means[k, 1:4], covs[k, 1:4, 1:4], color)
     for name, positions in self.store["rollouts"]:
-      for pos in positions:
-        ax.plot(pos[:, PLANE[0]], pos[:, PLANE[1]], color="k", lw=0.7, ls="--")
+      for i, pos in enumerate(positions):
+        ax.plot(pos[:, PLANE[0]], pos[:, PLANE[1]], color="k", lw=0.7, ls="--",
+                label="executed (robot)" if i == 0 else None)
     if "demos" in self.store:
-      for demo in self.store["demos"]:
-        ax.plot(demo[:, 1 + PLANE[0]], demo[:, 1 + PLANE[1]], color="0.7", lw=0.7)
+      for i, demo in enumerate(self.store["demos"]):
+        ax.plot(demo[:, 1 + PLANE[0]], demo[:, 1 + PLANE[1]], color="0.7", lw=0.7,
+                label="demonstrations" if i == 0 else None)
     _plane(ax, "Fig. 5: reproductions for new frames (dashed: executed)")
     ax.legend(fontsize=7)
     self._save(fig, "fig5_reproductions.png")
@@ -144,7 +149,7 @@ class FigureRecorder:
         axes[1, c].plot(times, force[:, a], label=AXES[a])
       axes[0, c].set_title(f"Fig. 7: {name}")
       axes[0, c].set_ylabel("deviation (m)")
-      axes[1, c].set_ylabel("push force (N)")
+      axes[1, c].set_ylabel("perturbation pulse (N)")
       axes[1, c].set_xlabel("t (s)")
       axes[0, c].legend()
     self._save(fig, "fig7_perturbations.png")

@@ -1,8 +1,10 @@
 """Progress lines and bars for long runs, with the standard library only.
 
 On a terminal a stage shows as a live line (`fit ........ 1.2 s`) and a counted task as a bar
-(`rollouts [#####-----] 5/10  2.1 s`); when stderr is not a terminal, or with `--quiet`,
-nothing is drawn. Stage wall times are kept either way (`timings`), for the metrics.
+(`rollouts [#####-----] 5/10  2.1 s`). When stderr is not a terminal (a log file, CI), every
+stage still prints a line when it starts and one when it ends, and a bar a line per tenth
+of its work: a long compile is never silent. With `--quiet` nothing is drawn. Stage wall
+times are kept either way (`timings`), for the metrics.
 """
 
 import contextlib
@@ -19,13 +21,21 @@ class Progress:
 
   def __init__(self, quiet: bool = False, stream=None):
     self.stream = stream if stream is not None else sys.stderr
-    self.enabled = not quiet and hasattr(self.stream, "isatty") and self.stream.isatty()
+    self.enabled = not quiet
+    self.live = hasattr(self.stream, "isatty") and self.stream.isatty()
     self.timings: dict[str, float] = {}
 
-  def _draw(self, text: str, end: bool = False) -> None:
-    if self.enabled:
+  def _draw(self, text: str, end: bool = False, line: bool = True) -> None:
+    """A live line on a terminal; elsewhere a plain line when `line` (or `end`)."""
+    if not self.enabled:
+      return
+    if self.live:
       self.stream.write("\r\033[K" + text + ("\n" if end else ""))
-      self.stream.flush()
+    elif line or end:
+      self.stream.write(text + "\n")
+    else:
+      return
+    self.stream.flush()
 
   @contextlib.contextmanager
   def stage(self, name: str):
@@ -60,11 +70,13 @@ class Bar:
     self.update(0)
 
   def update(self, n: int = 1, info: str = "") -> None:
+    before = 10 * self.done // self.total
     self.done = min(self.done + n, self.total)
     filled = self.WIDTH * self.done // self.total
     elapsed = time.perf_counter() - self.start
+    tenth = self.done == 0 or 10 * self.done // self.total > before
     self.progress._draw(f"{self.name:<12} [{'#' * filled}{'-' * (self.WIDTH - filled)}] "
-                        f"{self.done}/{self.total}  {elapsed:6.1f} s  {info}")
+                        f"{self.done}/{self.total}  {elapsed:6.1f} s  {info}", line=tenth)
 
   def close(self) -> None:
     elapsed = time.perf_counter() - self.start

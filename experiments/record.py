@@ -4,13 +4,15 @@ Experiments compute first and log after (a separate stage), with numpy arrays. E
 
   world/demos/demo_<i>               demonstrations (Fig. 3, world view), LineStrips3D
   world/demos/frames                 their start/target frames, Arrows3D
-  frames/frame_<j>/demos, gaussians  demonstrations and TP-GMM ellipsoids in frame j (Fig. 3)
+  frames/<start|target>/demos, gaussians  demonstrations and TP-GMM ellipsoids seen from
+                                     the start / target frame (Fig. 3)
   world/<name>/gaussians, reference  product of Gaussians and GMR path for new frames (Fig. 5)
   world/<name>/executed              the robot's executed paths (sample of rollouts)
   world/robot/links/<body>, skeleton robot links from the simulation (MJX xpos / xquat)
   plots/reference/<block>/<axis>     GMR mean and +-2 sigma band over time (Fig. 4)
   plots/gains/<gain>                 diagonals of K^P, K^V, K^F over time (Fig. 6)
-  plots/perturbation/<push>/...      deviation and force under perturbation pulses (Fig. 7)
+  plots/perturbation/<push>/...      deviation under a perturbation pulse, and the pulse (N)
+                                     (Fig. 7)
   plots/rollouts/<quantity>          mean and 5-95 % band over all rollouts
   stats/<metric>                     histogram of a per-rollout metric over all rollouts
 
@@ -18,15 +20,29 @@ Time series go in bulk with `send_columns` on the `time` timeline (seconds); sta
 with one `log` each. MuJoCo quaternions (wxyz) are converted to Rerun's (xyzw).
 """
 
+import socket
+import urllib.parse
 from pathlib import Path
 
 import numpy as np
+
+CONNECT_SCHEMES = ("rerun", "rerun+http", "rerun+https")
+CONNECT_TIMEOUT_S = 3.0  # the wait for a --connect viewer before the run goes on without it
+FLUSH_TIMEOUT_S = 10.0  # the most `close` waits for a stream to drain
 
 AXES = ("x1", "x2", "x3")
 BLOCKS = ("position", "velocity", "force")
 _PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40],
                      [148, 103, 189], [140, 86, 75], [227, 119, 194], [127, 127, 127],
                      [188, 189, 34], [23, 190, 207]], np.uint8)
+
+
+FRAME_NAMES = ("start", "target")  # the task frames j = 0, 1 (Section VI-A)
+
+
+def frame_name(j: int) -> str:
+  """The name of task frame j: start, target (then frame_<j>)."""
+  return FRAME_NAMES[j] if j < len(FRAME_NAMES) else f"frame_{j}"
 
 
 def colors(n: int) -> np.ndarray:
@@ -75,6 +91,35 @@ def ellipsoids(means: np.ndarray, covs: np.ndarray, n_sigma: float = 2.0):
   vecs[flip, :, 0] *= -1.0
   half = n_sigma * np.sqrt(np.clip(vals, 0.0, None))
   return np.asarray(means, np.float64), half, rotation_to_quat_xyzw(vecs)
+
+
+def parse_url(url: str) -> tuple[str, int]:
+  """(host, port) of a Rerun viewer's URL (`rerun+http://127.0.0.1:9876/proxy`).
+
+  Raises:
+    ValueError: not such a URL (one line, naming what is wrong).
+  """
+  u = urllib.parse.urlsplit(url)
+  if u.scheme not in CONNECT_SCHEMES:
+    raise ValueError(f"expected a URL like rerun+http://127.0.0.1:9876/proxy (scheme "
+                     f"{' | '.join(CONNECT_SCHEMES)}), got {url!r}")
+  try:
+    port = u.port
+  except ValueError:
+    port = None
+  if not u.hostname or port is None:
+    raise ValueError(f"expected a host and a port, as in rerun+http://127.0.0.1:9876/proxy, "
+                     f"got {url!r}")
+  return u.hostname, port
+
+
+def reachable(host: str, port: int, timeout: float = CONNECT_TIMEOUT_S) -> bool:
+  """Whether something accepts a TCP connection at host:port within `timeout` s."""
+  try:
+    with socket.create_connection((host, port), timeout=timeout):
+      return True
+  except OSError:
+    return False
 
 
 class Tee:
@@ -172,8 +217,9 @@ class Recorder:
     """Demos seen from each frame, local (N, T, P, D), and TP-GMM means (K, P, D), covs."""
     self.n_frames = local.shape[2]
     for j in range(self.n_frames):
-      self._strips(f"frames/frame_{j}/demos", local[:, :, j, 1:4], radius=0.002)
-      self._ellipsoids(f"frames/frame_{j}/gaussians", means[:, j, 1:4], covs[:, j, 1:4, 1:4])
+      name = frame_name(j)
+      self._strips(f"frames/{name}/demos", local[:, :, j, 1:4], radius=0.002)
+      self._ellipsoids(f"frames/{name}/gaussians", means[:, j, 1:4], covs[:, j, 1:4, 1:4])
 
   def reproduction(self, name: str, means: np.ndarray, covs: np.ndarray,
                    reference: np.ndarray) -> None:
@@ -221,7 +267,7 @@ class Recorder:
 
   def perturbation(self, name: str, times: np.ndarray, deviation: np.ndarray,
                    force: np.ndarray, positions: np.ndarray | None = None) -> None:
-    """A perturbed run: deviation from the unperturbed run (T, 3), push force (T, 3)."""
+    """A perturbed run: deviation from the unperturbed run (T, 3), the pulse applied (T, 3)."""
     self._series(f"plots/perturbation/{name}/deviation", times, deviation, AXES)
     self._series(f"plots/perturbation/{name}/force", times, force, AXES)
     if positions is not None:
@@ -276,7 +322,8 @@ class Recorder:
     """Views for what was logged: the world, each frame, the plots of Figs. 4, 6, 7."""
     rrb = self.rrb
     spatial = [rrb.Spatial3DView(origin="world", name="Task (Figs. 3, 5)")]
-    frames = [rrb.Spatial3DView(origin=f"frames/frame_{j}", name=f"Frame {j + 1} (Fig. 3)")
+    frames = [rrb.Spatial3DView(origin=f"frames/{frame_name(j)}",
+                                name=f"{frame_name(j).capitalize()} frame (Fig. 3)")
               for j in range(self.n_frames)]
     plots = [rrb.TimeSeriesView(origin=f"plots/{key}", name=title) for key, title in (
         ("reference", "GMR reference (Fig. 4)"), ("gains", "Gain diagonals (Fig. 6)"),
@@ -288,7 +335,8 @@ class Recorder:
                                         column_shares=[3, 2]), collapse_panels=False)
 
   def close(self) -> None:
-    """Sends the blueprint and flushes the stream (the file is complete afterwards)."""
+    """Sends the blueprint and flushes the stream (the file is complete afterwards); waits
+    at most `FLUSH_TIMEOUT_S` for a streamed viewer."""
     self.rec.send_blueprint(self.blueprint())
-    self.rec.flush()
+    self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
     self.rec.disconnect()

@@ -24,7 +24,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh, PartitionSpec
 
 try:  # jax >= 0.7 exports shard_map at the top level; older releases had it in experimental.
   _shard_map = jax.shard_map
@@ -180,15 +180,3 @@ def sharded_vmap(fn: Callable, *, n_devices: int = 0,
     A jitted function of the batched arguments; outputs (B, ...) sharded over the devices.
   """
   return jax.jit(shard_vmap(fn, batch_mesh(n_devices), in_axes, check_vma, chunk_size))
-
-
-def put_batch(tree: Any, mesh: Mesh) -> Any:
-  """Places a pytree whose leaves have a leading batch axis divisible by the mesh size on the
-  mesh, split along `BATCH` (to avoid a transfer from one device when the call starts)."""
-  sharding = NamedSharding(mesh, PartitionSpec(BATCH))
-  return jax.device_put(tree, sharding)
-
-
-def put_replicated(tree: Any, mesh: Mesh) -> Any:
-  """Places a pytree on every device of `mesh` (replicated)."""
-  return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))

@@ -5,21 +5,18 @@ One compiled, vmapped program runs, for the same learned model:
   - the nominal frames without perturbation, and once per `perturbation.axes`, pushed by a
     pulse along that axis at `perturbation.time` (Fig. 7).
 Every lane has the same pytree shapes (one pulse slot, zero force where unperturbed).
-Robot link poses for the recording are recomputed from the simulated joint angles with
-MuJoCo C (`mj_kinematics` on the same model; the same xpos / xquat MJX has).
+The rollouts run as one `sims.rollout_batch` (its input checks included). Robot link poses
+for the recording are recomputed from the simulated joint angles by `sims.links` (MuJoCo C).
 """
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
-import experiments
 import sims
-from sims import model as sim_model
+from sims import links
 from experiments.config import Config, ConfigError
 
 
@@ -30,11 +27,12 @@ class SimResult:
   Attributes:
     times: (T,) s.
     positions: (B, T, 3) executed end-effector paths for the new frames.
-    metrics: name -> (B,) per-rollout metrics of `sims.Metrics` (finite: bool).
+    metrics: `sims.Metrics` (numpy, B leading) of the new-frame rollouts.
     per_step: name -> (B, T) quantities over time (tracking error |x - xbar|, m).
     nominal: `sims.Trajectory` (numpy, T leading) of the unperturbed nominal run.
     deviations: pushed axis -> (T, 3) x_pushed - x_nominal, m.
-    push_forces: pushed axis -> (T, 3) the partner's force in the pushed run, N.
+    pulses: pushed axis -> (T, 3) the perturbation pulse applied in the pushed run, N.
+    push_forces: pushed axis -> (T, 3) the partner's whole force in the pushed run, N.
     push_positions: pushed axis -> (T, 3) the pushed run's path.
     joints: (S, T, nv) joint angles of the logged sample of new-frame rollouts.
     humans: the partners of the B new-frame rollouts (`sims.HumanParams`, B leading).
@@ -42,34 +40,15 @@ class SimResult:
 
   times: np.ndarray
   positions: np.ndarray
-  metrics: dict
+  metrics: sims.Metrics
   per_step: dict
   nominal: object
   deviations: dict
+  pulses: dict
   push_forces: dict
   push_positions: dict
   joints: np.ndarray
   humans: object = None
-
-
-def make_env(config: Config) -> sims.Env:
-  """The simulated robot and loop rates of the config."""
-  ro = config.rollout
-  try:
-    return sims.make_env(ro.robot, physics_dt=ro.physics_dt, control_dt=ro.control_dt,
-                         osc=sims.OSCConfig(shape_inertia=ro.inertia_shaping),
-                         noise_std=ro.force_noise, checkpoint=False,
-                         force_feedback=ro.force_feedback,
-                         dtype=jnp.dtype(config.experiment.dtype))
-  except ValueError as e:
-    raise ConfigError(f"rollout: {e}") from None
-
-
-def tasks(origins: np.ndarray, rotations: np.ndarray, dtype) -> sims.Task:
-  """Start/target frames (B, 2, 3), (B, 2, 3, 3) -> a batched `sims.Task`."""
-  f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
-  return sims.Task(f(origins[:, 0]), f(rotations[:, 0]), f(origins[:, 1]), f(rotations[:, 1]))
-
 
 def humans(config: Config, key: jax.Array, n_new: int, duration: float, dtype, heights=None,
            reach: float = 1.0):
@@ -104,15 +83,17 @@ def humans(config: Config, key: jax.Array, n_new: int, duration: float, dtype, h
   return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), sampled, stacked), axes
 
 
-def _rollouts(env, gains, task, human, keys):
-  return jax.vmap(sims.rollout, in_axes=(None, 0, 0, 0, 0))(env, gains, task, human, keys)
+def pulse_profile(human, times: np.ndarray) -> np.ndarray:
+  """(T, 3) the pulses of one partner (`sims.human.pulse_force`) at `times` (T,), N."""
+  t = np.asarray(times, np.float64)[:, None]
+  on = (t >= np.asarray(human.pulse_start)) & (t < np.asarray(human.pulse_end))
+  return on.astype(np.float64) @ np.asarray(human.pulse_force, np.float64)
 
 
-def run(config: Config, demos, origins, rotations, times, gains, key, progress) -> SimResult:
-  """Rollouts for frames (1 + B, 2, 3) / (1 + B, 2, 3, 3) (index 0: nominal) and gains with
-  the same leading axis; see the module docstring."""
-  del demos, progress
-  env = make_env(config)
+def run(config: Config, env: sims.Env, origins, rotations, times, gains, key) -> SimResult:
+  """Rollouts on `env` for frames (1 + B, 2, 3) / (1 + B, 2, 3, 3) (index 0: nominal) and
+  gains with the same leading axis; see the module docstring."""
+  import experiments
   dtype = jnp.dtype(config.experiment.dtype)
   n_new = len(origins) - 1
   duration = float(times[-1])
@@ -121,86 +102,47 @@ def run(config: Config, demos, origins, rotations, times, gains, key, progress) 
   human, axes = humans(config, key, n_new, duration, dtype, heights, env.sm.reach)
   # Lanes: the B new frames, then the nominal frames once per nominal partner.
   lane = np.concatenate([np.arange(1, n_new + 1), np.zeros(1 + len(axes), int)])
-  task = tasks(origins[lane], rotations[lane], dtype)
+  f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+  o, r = origins[lane], rotations[lane]
+  task = sims.Task(f(o[:, 0]), f(r[:, 0]), f(o[:, 1]), f(r[:, 1]))
+  g = jax.tree.map(lambda a: a[lane], gains)._replace(riccati=None, converged=None)
+  keys = jax.random.split(jax.random.fold_in(key, 1), len(lane))
+  options = dict(experiments.FAST_COMPILE_OPTIONS) if config.experiment.fast_compile else None
   try:
-    sims.check_task(env.sm, task)
+    res = sims.rollout_batch(env, g, task, human, keys, compiler_options=options,
+                             finite_gains=False)
   except ValueError as e:
     raise ConfigError(f"rollout.frame_jitter: new frames out of the robot's reach ({e})") from None
-  g = jax.tree.map(lambda a: a[lane], gains)
-  g = g._replace(riccati=None, converged=None)
-  keys = jax.random.split(jax.random.fold_in(key, 1), len(lane))
-  res = experiments.jit(_rollouts, fast_compile=config.experiment.fast_compile)(
-      env, g, task, human, keys)
   traj = jax.tree.map(np.asarray, res.traj)
-  metrics = {k: np.asarray(v)[:n_new] for k, v in res.metrics._asdict().items()}
+  metrics = jax.tree.map(lambda v: np.asarray(v)[:n_new], res.metrics)
   ref = np.asarray(g.reference)
   track = np.linalg.norm(traj.x - ref[..., :3], axis=-1)
   nominal = jax.tree.map(lambda a: a[n_new], traj)
-  dev, force, pos = {}, {}, {}
+  t = np.asarray(traj.time[0])
+  dev, pulse, force, pos = {}, {}, {}, {}
   for i, a in enumerate(axes):
-    pushed = jax.tree.map(lambda arr: arr[n_new + 1 + i], traj)
+    lane_i = n_new + 1 + i
+    pushed = jax.tree.map(lambda arr: arr[lane_i], traj)
     dev[a], force[a], pos[a] = pushed.x - nominal.x, pushed.f_human, pushed.x
+    pulse[a] = pulse_profile(jax.tree.map(lambda v: np.asarray(v)[lane_i], human), t)
   n_sample = min(config.record.n_sample, n_new)
-  return SimResult(times=np.asarray(traj.time[0]), positions=traj.x[:n_new], metrics=metrics,
+  return SimResult(times=t, positions=traj.x[:n_new], metrics=metrics,
                    per_step={"tracking_error": track[:n_new]}, nominal=nominal,
-                   deviations=dev, push_forces=force, push_positions=pos,
+                   deviations=dev, pulses=pulse, push_forces=force, push_positions=pos,
                    joints=traj.q[:n_sample],
                    humans=jax.tree.map(lambda a: np.asarray(a)[:n_new], human))
-
-
-@functools.lru_cache(maxsize=2)
-def _mj_model(name: str) -> mujoco.MjModel:
-  return sim_model.load_mj_model(name)
-
-
-def body_poses(robot: str, joints: np.ndarray):
-  """Link poses along a trajectory of joint angles (T, nv), by MuJoCo C forward kinematics.
-
-  Returns:
-    names (NB,), positions (T, NB, 3), quaternions (T, NB, 4) wxyz, world body excluded.
-  """
-  m = _mj_model(robot)
-  d = mujoco.MjData(m)
-  nb = m.nbody - 1
-  xpos, xquat = np.zeros((len(joints), nb, 3)), np.zeros((len(joints), nb, 4))
-  for t, q in enumerate(np.asarray(joints, np.float64)):
-    d.qpos[:] = q
-    mujoco.mj_kinematics(m, d)
-    xpos[t], xquat[t] = d.xpos[1:], d.xquat[1:]
-  names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i) or f"body_{i}"
-           for i in range(1, m.nbody)]
-  return names, xpos, xquat
-
-
-def link_geoms(robot: str) -> dict[str, list[dict]]:
-  """The model's geoms per body name: type (capsule / cylinder / sphere / box), MuJoCo size,
-  position and wxyz quaternion in the body frame, rgba. Bodies without geoms are left out."""
-  m = _mj_model(robot)
-  kinds = {int(mujoco.mjtGeom.mjGEOM_CAPSULE): "capsule",
-           int(mujoco.mjtGeom.mjGEOM_CYLINDER): "cylinder",
-           int(mujoco.mjtGeom.mjGEOM_SPHERE): "sphere", int(mujoco.mjtGeom.mjGEOM_BOX): "box"}
-  out: dict[str, list[dict]] = {}
-  for g in range(m.ngeom):
-    kind, body = kinds.get(int(m.geom_type[g])), int(m.geom_bodyid[g])
-    if kind is None or body == 0:
-      continue
-    name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, body) or f"body_{body}"
-    out.setdefault(name, []).append(dict(
-        type=kind, size=np.array(m.geom_size[g]), pos=np.array(m.geom_pos[g]),
-        quat=np.array(m.geom_quat[g]), rgba=np.array(m.geom_rgba[g])))
-  return out
 
 
 def log(config: Config, recorder, sim: SimResult) -> None:
   """Rollouts (sample in full, all as statistics), perturbations and the robot's links."""
   s = config.record.stride
   t = sim.times[::s]
-  metrics = {k: v for k, v in sim.metrics.items() if k != "finite"}
+  metrics = {k: v for k, v in sim.metrics._asdict().items() if k not in ("finite", "ik_ok")}
   recorder.rollouts("rollouts", t, sim.positions[:, ::s], metrics,
                     {k: v[:, ::s] for k, v in sim.per_step.items()}, config.record.n_sample)
   for a in sim.deviations:
-    recorder.perturbation(f"push_x{a}", t, sim.deviations[a][::s], sim.push_forces[a][::s],
+    recorder.perturbation(f"push_x{a}", t, sim.deviations[a][::s], sim.pulses[a][::s],
                           sim.push_positions[a][::s])
   if config.record.robot:
-    names, xpos, xquat = body_poses(config.rollout.robot, sim.nominal.q[::s])
-    recorder.robot(t, names, xpos, xquat, link_geoms(config.rollout.robot))
+    names, xpos, xquat = links.body_poses(config.rollout.robot, sim.nominal.q[::s])
+    recorder.robot(t, names, xpos, xquat, links.link_geoms(config.rollout.robot))

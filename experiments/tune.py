@@ -34,7 +34,7 @@ import sims
 import tpgmm_jax as tg
 from tpgmm_jax.gains import r_from_cholesky, r_from_log_diag
 from experiments import data as data_lib
-from experiments import objective, reproduce, sharding, simulate, sweep
+from experiments import objective, pipeline, sharding
 from experiments.config import Config, ConfigError
 
 PAPER_R = 0.01  # the paper's hand-set R = 0.01 I (Section VI)
@@ -96,7 +96,7 @@ def _optimizer(name: str, learning_rate: float):
           "lbfgs": lambda lr: optax.lbfgs(learning_rate=lr)}[name](learning_rate)
 
 
-def make_tuner(ev: sweep.Evaluator, *, parameterization: str, optimizer: str,
+def make_tuner(ev: pipeline.Evaluator, *, parameterization: str, optimizer: str,
                learning_rate: float, n_devices: int, chunk_size: int | None = None,
                fast_compile: bool = False) -> Tuner:
   """Builds the jitted step and evaluation of a tuning run (see `Tuner`)."""
@@ -117,7 +117,7 @@ def make_tuner(ev: sweep.Evaluator, *, parameterization: str, optimizer: str,
     value, n_finite = objective.finite_mean(m["objective"], m["finite"])
     return value, n_finite
 
-  options = sweep.compiler_options(fast_compile)
+  options = pipeline.compiler_options(fast_compile)
 
   @functools.partial(jax.jit, compiler_options=options)
   def step(theta, opt_state, model, batch):
@@ -143,11 +143,11 @@ def make_tuner(ev: sweep.Evaluator, *, parameterization: str, optimizer: str,
 
 
 @functools.lru_cache(maxsize=4)
-def cached_tuner(config: Config, times: tuple, n_devices: int) -> tuple[sweep.Evaluator, Tuner]:
+def cached_tuner(config: Config, times: tuple, n_devices: int) -> tuple[pipeline.Evaluator, Tuner]:
   """The Evaluator and Tuner of a config, memoized (repeated runs reuse the compiled step)."""
   tu = config.tune
-  env = dataclasses.replace(simulate.make_env(config), checkpoint=tu.checkpoint)
-  ev = sweep.Evaluator.from_config(config, times, env)
+  env = dataclasses.replace(pipeline.make_env(config), checkpoint=tu.checkpoint)
+  ev = pipeline.Evaluator.from_config(config, times, env)
   tuner = make_tuner(ev, parameterization=tu.parameterization, optimizer=tu.optimizer,
                      learning_rate=tu.learning_rate, n_devices=n_devices,
                      chunk_size=getattr(tu, "chunk_size", None) or None,
@@ -159,14 +159,14 @@ def prepare(config: Config, demos: data_lib.Demos):
   """Control times and the training / held-out batches (frames, partners, noise keys)."""
   dtype = jnp.dtype(config.experiment.dtype)
   ro, tu = config.rollout, config.tune
-  times = reproduce.control_times(demos, ro.control_dt)
+  times = pipeline.control_times(demos, ro.control_dt)
   n = tu.n_train_frames + tu.n_heldout_frames
   d_origins, d_rotations = demos.frame_poses()
-  origins, rotations = reproduce.new_frames(reproduce.keys(config.experiment.seed)["frames"],
+  origins, rotations = pipeline.new_frames(pipeline.keys(config.experiment.seed)["frames"],
                                             d_origins, d_rotations, n, ro.frame_jitter,
-                                            ro.angle_jitter, sm=simulate.make_env(config).sm)
+                                            ro.angle_jitter, sm=pipeline.make_env(config).sm)
   origins, rotations = jnp.asarray(origins[1:], dtype), jnp.asarray(rotations[1:], dtype)
-  k_h, k_noise = jax.random.split(reproduce.keys(config.experiment.seed)["rollouts"])
+  k_h, k_noise = jax.random.split(pipeline.keys(config.experiment.seed)["rollouts"])
   humans = sims.sample_humans(k_h, n, float(times[-1]),
                               optimal=1.0 if ro.human == "optimal" else 0.0, dtype=dtype)
   keys = jax.random.split(k_noise, n)
@@ -179,7 +179,7 @@ def _summary(m: dict) -> dict:
   """Means over the finite rollouts of a metrics dict of (B,) arrays, and counts."""
   ok = np.asarray(m["finite"], bool)
   out = {"n_rollouts": int(ok.size), "n_not_finite": int(np.sum(~ok))}
-  for name in sweep.METRICS:
+  for name in pipeline.METRICS:
     v = np.asarray(m[name], np.float64)[ok]
     out[name] = float(v.mean()) if v.size else float("nan")
   return out
@@ -206,19 +206,19 @@ def setup(config: Config, progress) -> Setup:
     n_devices = len(sharding.devices(tu.n_devices))
   except ValueError as e:
     raise ConfigError(f"tune.n_devices: {e}") from None
-  ks = reproduce.keys(config.experiment.seed)
+  ks = pipeline.keys(config.experiment.seed)
   with progress.stage("demonstrations"):
     demos = data_lib.load_demos(config, ks["demos"])
   if demos.spatial_dim != 3:
     raise ConfigError(f"demos.path: tuning needs D = 10 ([t; x; xd; f] in 3-D), got D = "
                       f"{demos.data.shape[-1]}")
   with progress.stage("learning (EM)"):
-    _, model, info, _ = reproduce.learn(config, demos, ks["init"])
+    _, model, info, _ = pipeline.learn(config, demos, ks["init"])
     jax.block_until_ready(model)
   times, train, heldout, origins, rotations = prepare(config, demos)
-  env = simulate.make_env(config)
+  env = pipeline.make_env(config)
   try:
-    sims.check_task(env.sm, simulate.tasks(np.asarray(origins), np.asarray(rotations), dtype))
+    sims.check_task(env.sm, pipeline.tasks(np.asarray(origins), np.asarray(rotations), dtype))
   except ValueError as e:
     raise ConfigError(f"rollout.frame_jitter: new frames out of the robot's reach ({e})") from None
   _, tuner = cached_tuner(config, tuple(float(x) for x in times), n_devices)
@@ -232,7 +232,7 @@ def setup(config: Config, progress) -> Setup:
 def initial_params(config: Config) -> tuple[np.ndarray, jax.Array]:
   """The diagonal (6,) of the config's R and its parameters theta."""
   c = config.control
-  diag0 = np.diag(sweep.cost_matrix(c.r, c.ratio, c.shape))
+  diag0 = np.diag(pipeline.cost_matrix(c.r, c.ratio, c.shape))
   return diag0, params_from_diagonal(diag0, config.tune.parameterization,
                                      jnp.dtype(config.experiment.dtype))
 

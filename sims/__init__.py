@@ -8,6 +8,12 @@ Import `tpgmm_jax` before jax (done here) so the jaxlib 0.10 CPU flag is set.
 
 import tpgmm_jax  # noqa: F401  (sets the jaxlib 0.10 CPU flag before jax starts)
 
+import contextlib as _contextlib
+import io as _io
+
+with _contextlib.redirect_stdout(_io.StringIO()):  # mujoco.mjx prints "Failed to import
+  from mujoco import mjx as _mjx  # noqa: E402,F401  (mujoco_)warp" on stdout: not ours to show
+
 from sims.control import OSCConfig  # noqa: E402
 from sims.env import Env, make_env  # noqa: E402
 from sims.human import HumanParams, make_human, sample_humans  # noqa: E402

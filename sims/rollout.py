@@ -89,8 +89,10 @@ class RolloutResult(NamedTuple):
   metrics: Metrics
 
 
-def check_gains(gains: ImpedanceGains, d: int = 3, batch: tuple = ()) -> int:
-  """Shape/finiteness checks (before tracing) of gains with leading `batch` dims; returns T."""
+def check_gains(gains: ImpedanceGains, d: int = 3, batch: tuple = (), finite: bool = True
+                ) -> int:
+  """Shape (and, with `finite`, finiteness) checks, before tracing, of gains with leading
+  `batch` dims; returns T."""
   nb = len(batch)
   _validate.check_ndim("gains.reference", gains.reference, (2 + nb,),
                       "(B, T, n)" if nb else "(T, n)")
@@ -100,7 +102,8 @@ def check_gains(gains: ImpedanceGains, d: int = 3, batch: tuple = ()) -> int:
               feedforward=(t, d), human_gain=(t, d, n), human_feedforward=(t, d))
   for name, shape in want.items():
     _validate.check_shape(f"gains.{name}", getattr(gains, name), tuple(batch) + shape)
-    _validate.check_finite(f"gains.{name}", getattr(gains, name))
+    if finite:
+      _validate.check_finite(f"gains.{name}", getattr(gains, name))
   if t < 1:
     raise ValueError("gains.reference: expected at least one control step (T >= 1)")
   return t
@@ -244,7 +247,8 @@ def _batched(gains_axis, options: tuple):
 
 def rollout_batch(env: Env, gains: ImpedanceGains, tasks: tasks_lib.Task,
                   humans: human_lib.HumanParams, keys: jax.Array, *,
-                  compiler_options: dict | None = None) -> RolloutResult:
+                  compiler_options: dict | None = None, finite_gains: bool = True
+                  ) -> RolloutResult:
   """B rollouts at once: `jit(vmap(rollout))`, after checking every input's values.
 
   Args:
@@ -253,6 +257,8 @@ def rollout_batch(env: Env, gains: ImpedanceGains, tasks: tasks_lib.Task,
     humans: HumanParams with a leading B axis (e.g. `sims.sample_humans`).
     keys: (B, 2) PRNG keys (`jax.random.split(key, B)`).
     compiler_options: XLA options for the compile (e.g. `sims.FAST_COMPILE` for tests).
+    finite_gains: require finite gains. False lets a controller whose Riccati solve failed
+      (NaN gains, `tg.impedance_gains`) run: its rollout goes unstable and is flagged.
 
   Returns:
     RolloutResult with a leading B axis.
@@ -264,7 +270,7 @@ def rollout_batch(env: Env, gains: ImpedanceGains, tasks: tasks_lib.Task,
   _validate.check_ndim("tasks.start_pos", tasks.start_pos, (2,), "(B, 3)")
   b = int(np.shape(tasks.start_pos)[0])
   axis = 0 if nd == 3 else None
-  check_gains(gains, batch=(b,) if axis == 0 else ())
+  check_gains(gains, batch=(b,) if axis == 0 else (), finite=finite_gains)
   tasks_lib.check_task(env.sm, tasks)
   _validate.check_shape("humans.grasp_time", humans.grasp_time, (b,), "(B,)")
   human_lib.check_human(humans)
@@ -279,15 +285,15 @@ def valid(metrics: Metrics) -> np.ndarray:
 
 
 def summarize(metrics: Metrics) -> dict:
-  """Batch summary: counts, and means over the valid rollouts only (NaN-safe).
+  """Batch summary: counts, and statistics over the valid rollouts only (NaN-safe).
 
   Args:
     metrics: Metrics with a leading B axis.
 
   Returns:
     dict with `n`, `n_not_finite` (unstable), `n_ik_failed` (initial pose not reached),
-    `n_valid`, and `mean_<field>` for every float metric over the valid rollouts (NaN when
-    none is valid).
+    `n_valid`, and `mean_<field>`, `std_<field>` (ddof 0), `max_<field>` for every float
+    metric over the valid rollouts (NaN when none is valid).
   """
   ok = valid(metrics)
   out = {"n": int(ok.size), "n_not_finite": int(np.sum(~np.asarray(metrics.finite, bool))),
@@ -296,5 +302,6 @@ def summarize(metrics: Metrics) -> dict:
     if name in ("finite", "ik_ok"):
       continue
     v = np.asarray(value, np.float64)[ok]
-    out[f"mean_{name}"] = float(np.mean(v)) if v.size else float("nan")
+    for stat, fn in (("mean", np.mean), ("std", np.std), ("max", np.max)):
+      out[f"{stat}_{name}"] = float(fn(v)) if v.size else float("nan")
   return out

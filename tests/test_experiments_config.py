@@ -143,6 +143,9 @@ def _good_npz():
     (lambda z: z["data"].__setitem__((0, 3, 4), np.nan), "'data' has 1 non-finite"),
     (lambda z: z["data"].__setitem__((0, 3, 0), -1.0), "(time) must be non-decreasing"),
     (lambda z: z["A"].__setitem__((0, 0, 1, 1), 0.0), "singular frames"),
+    (lambda z: z["data"].__setitem__((1, slice(None), 0), 0.5), "(time) is constant in "
+     "demonstration 1"),
+    (lambda z: z.update(data=z["data"][:, :4]), "T >= 5 steps"),
 ])
 def test_bad_npz_is_a_one_line_error(tmp_path, capsys, change, message):
   arrays = _good_npz()

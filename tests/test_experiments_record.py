@@ -96,8 +96,8 @@ def test_recording_holds_the_expected_entities(synthetic_recording):
   expected = {
       "/world/demos/demo_0": "LineStrips3D:strips",
       "/world/demos/frames": "Arrows3D:vectors",
-      "/frames/frame_0/gaussians": "Ellipsoids3D:half_sizes",
-      "/frames/frame_1/demos": "LineStrips3D:strips",
+      "/frames/start/gaussians": "Ellipsoids3D:half_sizes",
+      "/frames/target/demos": "LineStrips3D:strips",
       "/world/reproduction_0/gaussians": "Ellipsoids3D:centers",
       "/world/reproduction_0/reference": "LineStrips3D:strips",
       "/plots/reference/position/x1": "Scalars:scalars",

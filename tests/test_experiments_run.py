@@ -56,8 +56,10 @@ def quickstart_run(tmp_path_factory):
 
 def test_quickstart_writes_its_outputs(quickstart_run):
   out = quickstart_run
-  for name in ("config.toml", "metrics.json", "recording.rrd", "demos.npz"):
+  for name in ("config.toml", "metrics.json", "recording.rrd", "demos.npz", "model.npz"):
     assert (out / name).is_file(), name
+  assert sorted(p.name for p in out.iterdir()) == sorted(
+      ("config.toml", "metrics.json", "recording.rrd", "demos.npz", "model.npz"))  # no staging
   config, _ = config_lib.load(str(out / "config.toml"))
   assert config.rollout.robot == "arm3" and config.model.n_components == 3
   metrics = json.loads((out / "metrics.json").read_text())
@@ -78,7 +80,7 @@ def test_quickstart_recording_holds_the_views(quickstart_run):
   entities = read_entities(quickstart_run / "recording.rrd")
   expected = [
       "/world/demos/demo_0", "/world/demos/demo_1", "/world/demos/frames",
-      "/frames/frame_0/gaussians", "/frames/frame_1/gaussians", "/frames/frame_0/demos",
+      "/frames/start/gaussians", "/frames/target/gaussians", "/frames/start/demos",
       "/world/nominal/gaussians", "/world/nominal/reference", "/world/reproduction_1/reference",
       "/plots/reference/position/x1", "/plots/reference/force/x3", "/plots/gains/stiffness",
       "/plots/gains/damping", "/plots/gains/force_gain", "/world/rollouts/executed",
@@ -172,3 +174,107 @@ def test_shipped_quickstart_carries_the_object_on_the_wam(tmp_path):
   assert m["peak_force"]["max"] < 30.0
   assert m["stability"]["margins_positive"]
   assert m["gain_limits"]["max_force_gain_sym"] <= 1.0 + 1e-5
+
+
+# -- the shared pipeline, saved models, outputs (issue 11) ---------------------------------------
+
+
+def _npz_args(run_dir):
+  return ("record.enabled=false", "demos.source=npz", f"demos.path={run_dir / 'demos.npz'}")
+
+
+def test_saved_model_holds_the_fit_reference_and_gains(quickstart_run):
+  from experiments import saved
+  s = saved.load(quickstart_run / "model.npz")
+  m = json.loads((quickstart_run / "metrics.json").read_text())
+  assert s.model.means.shape == (3, 2, 10) and s.model.covs.shape == (3, 2, 10, 10)
+  assert int(s.info.n_iter) == m["em"]["n_iter"] and s.bic == pytest.approx(m["em"]["bic"])
+  t = len(s.times)
+  assert s.gains.stiffness.shape == (t, 3, 3) and s.gains.reference.shape == (t, 9)
+  with np.load(quickstart_run / "demos.npz") as z:
+    np.testing.assert_array_equal(s.demos.data, z["data"])
+
+
+def test_model_path_skips_learning_resolves_once_and_cleans_a_reused_out(
+    quickstart_run, tmp_path, capsys, monkeypatch):
+  """`--set model.path=RUN/model.npz`: no demonstrations simulated, no EM, the same results;
+  the env and the keys are built once; a reused --out loses the stale files of this tool
+  (not the user's); an unreachable --connect viewer is a warning and the run completes."""
+  import socket
+  import sims
+  from experiments import pipeline
+  first = json.loads((quickstart_run / "metrics.json").read_text())
+  out = tmp_path / "reused"
+  out.mkdir()
+  for stale in ("fig3_frames.png", "sweep.csv", "metrics.json"):
+    (out / stale).write_text("from an earlier run")
+  (out / "notes.txt").write_text("mine")
+  calls = {"make_env": 0, "keys": 0}
+
+  def count(name, fn):
+    def wrapped(*a, **k):
+      calls[name] += 1
+      return fn(*a, **k)
+    return wrapped
+  monkeypatch.setattr(sims, "make_env", count("make_env", sims.make_env))
+  monkeypatch.setattr(pipeline, "keys", count("keys", pipeline.keys))
+  monkeypatch.setattr(pipeline, "_learn", lambda *a, **k: pytest.fail("EM ran"))
+  with socket.socket() as s:  # a port nothing listens on
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+  args = tiny_args("quickstart", out, f"model.path={quickstart_run / 'model.npz'}")
+  code = main(args + ["--connect", f"rerun+http://127.0.0.1:{port}/proxy"])
+  _, err = capsys.readouterr()
+  assert code == 0, err
+  assert "warning: --connect" in err and str(port) in err
+  assert calls == {"make_env": 1, "keys": 1}
+  m = json.loads((out / "metrics.json").read_text())
+  assert m["em"] == first["em"] and m["placement_error"] == first["placement_error"]
+  assert "model (loaded)" in m["timings_s"] and "learning (EM)" not in m["timings_s"]
+  assert m["model_path"] == str(quickstart_run / "model.npz")
+  names = sorted(p.name for p in out.iterdir())
+  assert names == sorted(("config.toml", "metrics.json", "recording.rrd", "demos.npz",
+                          "model.npz", "notes.txt")), names
+  assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_python_api_returns_the_metrics_and_keeps_nothing(quickstart_run, tmp_path,
+                                                           monkeypatch):
+  import experiments
+  monkeypatch.chdir(tmp_path)
+  m = experiments.run("quickstart", overrides=TINY + _npz_args(quickstart_run), out=None)
+  first = json.loads((quickstart_run / "metrics.json").read_text())
+  assert m["kind"] == "quickstart" and m["em"] == first["em"]
+  assert m["placement_error"]["mean"] == pytest.approx(first["placement_error"]["mean"])
+  assert list(tmp_path.iterdir()) == []  # no folder, no staging left behind
+
+
+def test_error_after_setup_leaves_no_folder(quickstart_run, tmp_path, capsys):
+  """K > N T is found once the demonstrations are loaded: nothing stays in --out."""
+  out = tmp_path / "out"
+  code = main(tiny_args("quickstart", out, *_npz_args(quickstart_run),
+                        "model.n_components=1000"))
+  _, err = capsys.readouterr()
+  assert code == 2 and err.count("\n") == 1 and "model.n_components: expected K <= N T" in err
+  assert list(tmp_path.iterdir()) == []
+
+
+def test_perturbation_plot_holds_the_pulse_not_the_partner(quickstart_run):
+  """Fig. 7's lower panel: the 10 N pulse along the pushed axis, zero elsewhere."""
+  import rerun as rr
+  rows = []
+  for chunk in rr.chunk.RrdReader(str(quickstart_run / "recording.rrd")).stream():
+    if chunk.entity_path == "/plots/perturbation/push_x1/force":
+      batch = chunk.to_record_batch()
+      if "Scalars:scalars" in batch.schema.names:
+        rows += batch.column("Scalars:scalars").to_pylist()
+  f = np.array(rows)
+  assert f.shape[1] == 3 and np.max(f[:, 0]) == pytest.approx(10.0)
+  assert set(np.unique(f[:, 0])) == {0.0, 10.0} and np.all(f[:, 1:] == 0.0)
+
+
+def test_show_prints_a_saved_runs_summary_with_units(quickstart_run, capsys):
+  assert main(["show", str(quickstart_run)]) == 0
+  out, _ = capsys.readouterr()
+  assert "placement_error (m): mean" in out and "peak_force (N)" in out
+  assert "wall_s (s)" in out and "human_effort (N^2 s)" in out

@@ -1,4 +1,4 @@
-"""The sweep experiment at a tiny size: csv rows, finite confidence intervals, one compile.
+"""The sweep experiment at a tiny size: csv rows, bootstrap intervals, ranking, one compile.
 
 Demonstrations come from a small synthetic `.npz` (bell-shaped carries for the 3-joint test
 arm, made here with numpy) so that no teacher simulation is compiled; the sweep itself runs
@@ -76,11 +76,12 @@ def tiny_config(*extra: str):
 def tiny_sweep():
   """(config, metrics, csv rows) of the tiny sweep on one device, run once per session."""
   if "sweep" not in _CACHE:
-    from experiments import progress, record, sweep
+    from experiments import pipeline, progress, record, sweep
     config = tiny_config("sweep.n_devices=1")
     out = tempfile.mkdtemp(prefix="tpgmm-sweep-out-")
     before = dict(sweep.TRACES)
-    metrics = sweep.run(config, out, record.Tee([]), progress.Progress(quiet=True))
+    metrics = sweep.run(pipeline.resolve(config), out, record.Tee([]),
+                        progress.Progress(quiet=True))
     traces = {k: sweep.TRACES[k] - before.get(k, 0) for k in ("program", "element")}
     with open(os.path.join(out, "sweep.csv")) as f:
       rows = list(csv.DictReader(f))
@@ -95,12 +96,13 @@ def test_csv_has_one_row_per_grid_point_with_finite_intervals():
   assert got == [(2, 0.05), (2, 0.5), (3, 0.05), (3, 0.5)]
   for r in rows:
     assert int(r["n_rollouts"]) == 5
-    n_ok = 5 - int(r["n_not_finite"])
-    assert n_ok >= 2, r
+    n_ok = int(r["n_valid"])
+    assert 2 <= n_ok <= 5 - int(r["n_not_finite"]), r
+    assert r["ranked"] == str(n_ok >= 0.9 * 5)
     for m in ("objective", "placement_error", "robot_effort", "human_effort"):
       mean, lo, hi = (float(r[f"{m}_{s}"]) for s in ("mean", "ci_lo", "ci_hi"))
       assert all(math.isfinite(v) for v in (mean, lo, hi)), (m, r)
-      assert lo <= mean <= hi
+      assert 0 <= lo <= mean <= hi  # non-negative metrics: never a negative bound
     # The objective is linear in the efforts and quadratic in the placement error, so its
     # mean minus the effort terms is w_p mean(e^2) >= w_p mean(e)^2 (Jensen).
     wp, wh, wr = (config.tune.w_placement, config.tune.w_human_effort,
@@ -123,20 +125,36 @@ def test_whole_sweep_is_traced_once():
   assert traces == {"program": 1, "element": 1}
 
 
-def test_intervals_match_the_normal_formula():
-  from experiments import sweep
+def test_bootstrap_interval_agrees_with_the_normal_one_on_normal_data():
+  """On 390 normal values the bootstrap interval of the mean is the textbook one,
+  mean +- z s / sqrt(n), to within the bootstrap's own noise (a few % of the width)."""
+  from experiments import stats
   rng = np.random.default_rng(3)
   v = rng.normal(2.0, 0.5, 400)
   ok = np.ones(400, bool)
   ok[:10] = False
   v[:5] = np.nan  # non-finite values never enter (and are flagged)
-  mean, lo, hi, n = sweep.interval(v, ok, 0.95)
+  mean, lo, hi, n = stats.bootstrap_interval(v, ok, 0.95)
   good = v[10:]
   half = 1.959963984540054 * good.std(ddof=1) / math.sqrt(390)
   assert n == 390
   assert mean == pytest.approx(good.mean(), rel=1e-12)
-  assert (lo, hi) == (pytest.approx(good.mean() - half), pytest.approx(good.mean() + half))
-  assert np.isnan(sweep.interval(v, np.zeros(400, bool), 0.95)[0])
+  assert lo == pytest.approx(good.mean() - half, abs=0.08 * half)
+  assert hi == pytest.approx(good.mean() + half, abs=0.08 * half)
+  assert stats.bootstrap_interval(v, ok, 0.95) == (mean, lo, hi, n)  # seeded
+  assert np.isnan(stats.bootstrap_interval(v, np.zeros(400, bool), 0.95)[0])
+  assert np.isnan(stats.bootstrap_interval(v[10:11], ok[10:11], 0.95)[1])  # n = 1: no CI
+
+
+def test_bootstrap_interval_of_a_skewed_non_negative_metric_is_not_negative():
+  """Mostly zeros and one large value (a saturation fraction, say): the normal interval's
+  lower end is negative, the bootstrap's is not."""
+  from experiments import stats
+  v = np.zeros(20)
+  v[0] = 1.0
+  mean, lo, hi, n = stats.bootstrap_interval(v, np.ones(20, bool), 0.95)
+  assert mean - 1.96 * v.std(ddof=1) / math.sqrt(20) < 0
+  assert 0.0 <= lo <= mean <= hi <= 1.0
 
 
 def test_table_counts_and_excludes_non_finite_rollouts():
@@ -146,11 +164,33 @@ def test_table_counts_and_excludes_non_finite_rollouts():
   vals = np.array([[1.0, 2.0, 3.0, 1e30]])
   metrics = {name: vals.copy() for name in sweep.METRICS}
   metrics["finite"] = np.array([[True, True, True, False]])
+  metrics["ik_ok"] = np.array([[True, True, True, True]])
   metrics["riccati_ok"] = np.array([[True, False, True, True]])
-  (row,) = sweep.table(grid, metrics, np.array([7.0]), 0.95)
-  assert row["n_not_finite"] == 1 and row["n_riccati_failed"] == 1
-  assert row["objective_mean"] == pytest.approx(2.0)  # the unstable rollout is left out
-  assert row["bic"] == 7.0
+  (row,) = sweep.table(grid, metrics, np.array([7.0]), 0.95, min_fraction=0.75)
+  assert row["n_not_finite"] == 1 and row["n_riccati_failed"] == 1 and row["n_valid"] == 3
+  assert row["placement_error_mean"] == pytest.approx(2.0)  # the unstable rollout left out
+  assert row["bic"] == 7.0 and row["ranked"]
+  metrics["ik_ok"] = np.array([[False, True, True, True]])  # a missed start counts as invalid
+  (row,) = sweep.table(grid, metrics, np.array([7.0]), 0.95, min_fraction=0.75)
+  assert row["n_valid"] == 2 and not row["ranked"]
+  assert row["placement_error_mean"] == pytest.approx(2.5)
+
+
+def test_a_point_resting_on_few_rollouts_is_not_ranked_best():
+  """The best grid point is the lowest objective among the ranked ones: a lower mean over
+  1 of 8 rollouts does not win (today's failure: "best" on 1 of 8, with a null interval)."""
+  from experiments import sweep
+  config = tiny_config("sweep.n_components=[3]", "sweep.r_scales=[0.1, 1.0]")
+  grid = sweep.make_grid(config)
+  vals = np.array([[0.1] * 8, [1.0] * 8])
+  metrics = {name: vals.copy() for name in sweep.METRICS}
+  metrics["finite"] = np.array([[True] + [False] * 7, [True] * 8])
+  metrics["riccati_ok"] = np.ones((2, 8), bool)
+  rows = sweep.table(grid, metrics, np.array([1.0]), 0.95, min_fraction=0.9)
+  assert [r["ranked"] for r in rows] == [False, True]
+  assert rows[0]["objective_mean"] < rows[1]["objective_mean"]
+  assert np.isnan(rows[0]["placement_error_ci_lo"])  # 1 valid rollout: no interval
+  assert sweep.best(rows)["grid_index"] == 1
 
 
 def test_grid_and_r_matrices():
@@ -166,8 +206,8 @@ def test_grid_and_r_matrices():
 
 
 def test_too_many_devices_is_a_config_error():
-  from experiments import progress, record, sweep
+  from experiments import pipeline, progress, record, sweep
   from experiments.config import ConfigError
   with pytest.raises(ConfigError, match="sweep.n_devices"):
-    sweep.run(tiny_config("sweep.n_devices=64"), tempfile.mkdtemp(), record.Tee([]),
-              progress.Progress(quiet=True))
+    sweep.run(pipeline.resolve(tiny_config("sweep.n_devices=64")), tempfile.mkdtemp(),
+              record.Tee([]), progress.Progress(quiet=True))

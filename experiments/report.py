@@ -1,0 +1,94 @@
+"""What a run reports: metrics to JSON, the printed summary (with units), the failure verdict.
+
+A run whose rollouts are mostly unstable (`UNSTABLE_FRACTION` or more of them not finite)
+has `failed(metrics)` say so; the command line prints it prominently and exits non-zero
+(`EXIT_UNSTABLE`) unless `--allow-unstable`.
+"""
+
+import math
+
+UNSTABLE_FRACTION = 0.5
+EXIT_UNSTABLE = 3
+
+# Units of the reported figures, by metric name (a per-rollout metric or a summary key).
+UNITS = {
+    "placement_error": "m", "reference_miss": "m", "release_tracking": "m",
+    "tracking_error": "m", "robot_effort": "m^2/s^3", "human_effort": "N^2 s",
+    "peak_force": "N", "saturation": "fraction of physics steps", "ik_error": "m + rad",
+    "objective": "unitless", "wall_s": "s", "compile_s": "s", "sweep_s": "s",
+    "rollouts_per_s": "rollouts/s", "first_step_s": "s", "s_per_step": "s",
+    "max_damping_dt": "unitless (physics_dt |eig K^V|)", "max_stiffness": "1/s^2",
+    "max_force_gain": "unitless", "max_force_gain_sym": "unitless", "confidence": "fraction",
+    "min_finite_fraction": "fraction", "log_likelihood": "nats per datapoint",
+    "r": "unitless", "ratio": "unitless",
+    "min_coupled_stiffness": "1/s^2", "max_spectral_radius": "unitless (< 1: stable)",
+    "partner_stiffness": "N/m", "partner_damping": "N s/m", "physics_dt": "s",
+}
+_SKIP = ("paper_checks", "kind", "seed", "timings_s", "grid", "evaluation")
+
+
+def jsonable(value):
+  """Metrics to JSON: numpy and jax scalars and arrays to Python, non-finite to null."""
+  if isinstance(value, dict):
+    return {str(k): jsonable(v) for k, v in value.items()}
+  if isinstance(value, (list, tuple)):
+    return [jsonable(v) for v in value]
+  if hasattr(value, "tolist"):
+    return jsonable(value.tolist())
+  if isinstance(value, float) and not math.isfinite(value):
+    return None
+  return value
+
+
+def _fmt(value) -> str:
+  if isinstance(value, float):
+    return f"{value:.4g}"
+  return "n/a" if value is None else str(value)
+
+
+def _label(key: str) -> str:
+  unit = UNITS.get(key)
+  return f"{key} ({unit})" if unit else key
+
+
+def failed(metrics: dict) -> str | None:
+  """A one-line verdict when most rollouts went unstable; None otherwise."""
+  bad = metrics.get("rollouts_not_finite")
+  total = metrics.get("n_rollouts_total", metrics.get("n_rollouts"))
+  if not isinstance(bad, int) or not isinstance(total, int) or total <= 0:
+    return None
+  if bad / total < UNSTABLE_FRACTION:
+    return None
+  return (f"{bad} of {total} rollouts went unstable ({100 * bad / total:.0f} %): the "
+          f"learned controller does not work on this config; its metrics cover the "
+          f"{total - bad} stable rollouts only")
+
+
+def summary(name: str, out_dir, metrics: dict) -> str:
+  """The text printed at the end of a run: every scalar and group with its unit."""
+  where = out_dir if out_dir is not None else "(not kept)"
+  lines = [f"== {name}: {metrics.get('kind', '')} (seed {metrics.get('seed')}) -> {where}"]
+  verdict = failed(metrics)
+  if verdict:
+    lines.append(f"  !! FAILED: {verdict}")
+  for key, value in metrics.items():
+    if key in _SKIP or isinstance(value, (dict, list)):
+      continue
+    lines.append(f"  {_label(key):<40} {_fmt(value)}")
+  for group, values in metrics.items():
+    if not isinstance(values, dict) or group in _SKIP:
+      continue
+    if not all(isinstance(v, (int, float, bool)) or v is None for v in values.values()):
+      continue
+    unit = UNITS.get(group)
+    inner = ", ".join(f"{k} {_fmt(v)}" + ("" if unit else
+                                          (f" {UNITS[k]}" if k in UNITS else ""))
+                      for k, v in values.items())
+    lines.append(f"  {_label(group)}: {inner}")
+  checks = metrics.get("paper_checks")
+  if checks:
+    lines.append(f"  paper checks ({sum(bool(c['pass']) for c in checks.values())}/"
+                 f"{len(checks)} pass):")
+    for key, c in checks.items():
+      lines.append(f"    [{'PASS' if c['pass'] else 'FAIL'}] {key:<44} {_fmt(c['value'])}")
+  return "\n".join(lines)
