@@ -149,7 +149,10 @@ def run(config_or_path, overrides=(), out=None, *, figures: bool = False, spawn:
              else config)
     metrics = runner(ctx, stage, recorder, progress)
     with progress.stage("write outputs"):
-      recorder.close()
+      try:
+        recorder.close()
+      except Exception as e:  # a viewer that went away mid-run: the metrics still get written
+        warn(f"recording: could not finish streaming ({type(e).__name__}: {e})")
     metrics = {"kind": config.experiment.kind, "seed": config.experiment.seed, **metrics,
                "wall_s": time.perf_counter() - start, "timings_s": dict(progress.timings)}
     (stage / "metrics.json").write_text(json.dumps(report.jsonable(metrics), indent=2) + "\n")
