@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tpgmm_jax.task_frames import task_frames
+from tpgmm_jax.frames import task_frames
 
 
 # ---------------------------------------------------------------- data

@@ -30,7 +30,7 @@ import sims
 import tpgmm_jax as tg
 from sims import ik as sims_ik
 from sims import tasks as tasks_lib
-from tpgmm_jax.task_frames import task_frames
+from tpgmm_jax.frames import task_frames
 from experiments import data as data_lib
 from experiments import objective
 from experiments.config import Config, ConfigError

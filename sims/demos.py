@@ -69,7 +69,7 @@ import numpy as np
 from sims import control, human as human_lib, ik, interaction, physics, tasks as tasks_lib
 from sims.env import Env
 from sims.model import make_data
-from tpgmm_jax.task_frames import task_frames as make_frames
+from tpgmm_jax.frames import task_frames as make_frames
 
 
 # The arm's controller while the teacher guides it (`_demo`): Eq. (2) with u = 0.

@@ -13,7 +13,7 @@ sensor noise, so a test knows where a new set of frames must put the reproductio
 The force is the partner's pull on the shared object while it is held, `f = e(t) (m a +
 c v)` (e: `sims.human.engagement`, 0 before the grasp and after the release; a, v the plan's
 acceleration and velocity), so it is 0 while approaching and retreating, as Fig. 4's.
-Frames `{b_j, A_j}` as Section VI-A's, in 2-D (`tpgmm_jax.task_frames`).
+Frames `{b_j, A_j}` as Section VI-A's, in 2-D (`tpgmm_jax.frames.task_frames`).
 """
 
 from typing import NamedTuple
@@ -24,7 +24,7 @@ import numpy as np
 
 from sims import human as human_lib
 from sims.planar import rot2
-from tpgmm_jax.task_frames import task_frames
+from tpgmm_jax.frames import task_frames
 
 PHASES = dict(approach_end=0.22, grasp=0.25, carry_start=0.30, carry_mid=0.50,
               carry_end=0.70, release=0.78, retreat_start=0.85, retreat_end=0.98)

@@ -4,7 +4,7 @@ A task is the pose of the robot's end-effector (`ee`) where the object is picked
 and released (frame T) (Section VI-A: `{b^S, A^S}`, `{b^T, A^T}`). The transport runs along
 the world x axis (x1 of the paper's Fig. 6); the frames are also rotated about z. The
 end-effector's own orientation is held fixed by the controller whatever the frames' rotation:
-the rotations enter through the task frames of the TP-GMM (`tpgmm_jax.task_frames`) and the
+the rotations enter through the task frames of the TP-GMM (`tpgmm_jax.frames.task_frames`) and the
 approach and retreat directions of the demonstrations.
 """
 

@@ -10,7 +10,7 @@ from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 
 import tpgmm_jax as tj
-from tpgmm_jax.task_frames import task_frames
+from tpgmm_jax.frames import task_frames
 from tpgmm_jax.types import TPGMM
 
 # Module-scope jitted programs: each shape compiles once for the whole file.

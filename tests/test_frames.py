@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import tpgmm_jax as tj
-from tpgmm_jax.task_frames import task_frames
+from tpgmm_jax.frames import task_frames
 
 to_frames_jit = jax.jit(tj.to_frames)
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import sims
-from tpgmm_jax.task_frames import task_frames as make_frames
+from tpgmm_jax.frames import task_frames as make_frames
 
 N, T, DURATION = 3, 40, 2.0
 

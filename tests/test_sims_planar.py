@@ -11,7 +11,7 @@ import pytest
 import sims
 import tpgmm_jax as tg
 from sims import human as human_lib, planar, planar_demos
-from tpgmm_jax.task_frames import task_frames
+from tpgmm_jax.frames import task_frames
 
 DURATION, N_SAMPLES, CONTROL_DT = 4.0, 100, 0.01
 

@@ -23,7 +23,7 @@ def synthetic_demos(path, *, n_demos=4, n_steps=25, duration=1.0, seed=0) -> Non
   within arm3's reach: minimum-jerk along x, a height bump, a force bump while carrying."""
   import sims
   from sims import tasks
-  from tpgmm_jax.task_frames import task_frames
+  from tpgmm_jax.frames import task_frames
 
   sm = sims.build_model("arm3")
   rng = np.random.default_rng(seed)

@@ -13,7 +13,7 @@ from tpgmm_jax.types import GMM, TPGMM, ImpedanceGains  # noqa: E402
 
 # --- learning (Section IV): exports added by the TP-GMM / GMR modules ---
 from tpgmm_jax.em import FitInfo, e_step, fit, m_step, mean_log_likelihood  # noqa: E402
-from tpgmm_jax.frames import to_frames  # noqa: E402
+from tpgmm_jax.frames import task_frames, to_frames  # noqa: E402
 from tpgmm_jax.gmr import gmr, gmr_trajectory  # noqa: E402
 from tpgmm_jax.kmeans import init_kmeans, init_time_slices  # noqa: E402
 from tpgmm_jax.product import product  # noqa: E402

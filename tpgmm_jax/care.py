@@ -46,8 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tpgmm_jax import _validate
-
-_HI = jax.lax.Precision.HIGHEST
+from tpgmm_jax.linalg import mm, spd_solve, sym  # noqa: F401  (mm, sym: re-exported)
 
 
 class CareResult(NamedTuple):
@@ -65,16 +64,6 @@ class CareResult(NamedTuple):
   residual: jax.Array
   converged: jax.Array
   iterations: jax.Array
-
-
-def mm(a, b):
-  """Matrix product at full precision (`Precision.HIGHEST`)."""
-  return jnp.matmul(a, b, precision=_HI)
-
-
-def sym(x):
-  """`(x + x^T) / 2` over the last two axes."""
-  return 0.5 * (x + jnp.swapaxes(x, -1, -2))
 
 
 def default_rtol(dtype) -> float:
@@ -156,8 +145,7 @@ def solve_lyapunov(a, c, max_iter: int = 60):
 
 def _gain_matrix(b, r):
   """`G = B R^{-1} B^T` by a Cholesky solve (R SPD)."""
-  rinv_bt = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(r, lower=True), b.T)
-  return mm(b, rinv_bt)
+  return mm(b, spd_solve(r, b.T))
 
 
 def care_residual(s, a, b, q, r):

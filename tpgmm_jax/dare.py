@@ -31,7 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tpgmm_jax.care import CareResult, check_riccati_inputs, default_rtol, mm, sym
+from tpgmm_jax.care import CareResult, check_riccati_inputs, default_rtol
+from tpgmm_jax.linalg import mm, spd_solve, sym
 
 DareResult = CareResult  # the same fields (S, residual, converged, iterations)
 
@@ -72,14 +73,13 @@ def dare_residual(s, a, b, q, r):
   sb = mm(s, b)
   m = sym(r) + mm(b.T, sb)
   bsa = mm(sb.T, a)
-  k = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(sym(m), lower=True), bsa)
+  k = spd_solve(m, bsa)
   return sym(mm(a.T, mm(s, a)) - mm(bsa.T, k) + sym(q) - s)
 
 
 def _dare_gain(s, a, b, r):
   sb = mm(s, b)
-  m = sym(sym(r) + mm(b.T, sb))
-  return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(m, lower=True), mm(sb.T, a))
+  return spd_solve(sym(r) + mm(b.T, sb), mm(sb.T, a))
 
 
 def _solve(a, b, q, r, max_iter, rtol):
@@ -87,8 +87,7 @@ def _solve(a, b, q, r, max_iter, rtol):
   eye = jnp.eye(n, dtype=a.dtype)
   q = sym(q)
   r = sym(r)
-  rinv_bt = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(r, lower=True), b.T)
-  g = sym(mm(b, rinv_bt))
+  g = sym(mm(b, spd_solve(r, b.T)))
   tol = float(np.sqrt(jnp.finfo(a.dtype).eps))
 
   def step(ak, gk, hk):

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tpgmm_jax import _validate
-from tpgmm_jax.care import mm, sym
+from tpgmm_jax.linalg import mm, spd_solve, sym
 
 
 class LqrSolution(NamedTuple):
@@ -44,10 +44,6 @@ class LqrSolution(NamedTuple):
   d: jax.Array
   K: jax.Array
   feedforward: jax.Array
-
-
-def _chol_solve(m, x):
-  return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(sym(m), lower=True), x)
 
 
 def _check(a, b, q, r, s_final, d_final):
@@ -89,9 +85,9 @@ def tracking_recursion(a, b, q, r, reference, s_final, d_final) -> LqrSolution:
     q_t, r_t, c_t = xs
     sb = mm(s1, b)
     m = r_t + mm(b.T, sb)
-    k = _chol_solve(m, mm(sb.T, a))
+    k = spd_solve(m, mm(sb.T, a))
     w = d1 - mm(s1, c_t[:, None])[:, 0]
-    kff = _chol_solve(m, mm(b.T, w[:, None]))[:, 0]
+    kff = spd_solve(m, mm(b.T, w[:, None]))[:, 0]
     acl = a - mm(b, k)
     s0 = sym(q_t + mm(a.T, mm(s1, acl)))
     d0 = mm(acl.T, w[:, None])[:, 0]
@@ -133,7 +129,7 @@ def riccati_ode(a, b, q, r, c, dt, s_final, d_final, *, substeps: int = 4) -> Lq
   def interval(carry, xs):
     s, d = carry
     q_t, r_t, c_t = xs
-    g = mm(b, _chol_solve(r_t, b.T))
+    g = mm(b, spd_solve(r_t, b.T))
 
     def rk4(_, y):
       s, d = y
@@ -152,6 +148,6 @@ def riccati_ode(a, b, q, r, c, dt, s_final, d_final, *, substeps: int = 4) -> Lq
                                    reverse=True)
   s_all = jnp.concatenate([s_seq, s_end[None]], axis=0)
   d_all = jnp.concatenate([d_seq, d_end[None]], axis=0)
-  k = jax.vmap(lambda r_t, s_t: _chol_solve(r_t, mm(b.T, s_t)))(r, s_all)
-  kff = jax.vmap(lambda r_t, d_t: _chol_solve(r_t, mm(b.T, d_t[:, None]))[:, 0])(r, d_all)
+  k = jax.vmap(lambda r_t, s_t: spd_solve(r_t, mm(b.T, s_t)))(r, s_all)
+  kff = jax.vmap(lambda r_t, d_t: spd_solve(r_t, mm(b.T, d_t[:, None]))[:, 0])(r, d_all)
   return LqrSolution(s_all, d_all, k, kff)
