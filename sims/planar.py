@@ -127,21 +127,28 @@ def rot2(angle) -> jax.Array:
 
 
 class Trajectory(NamedTuple):
-  """At the start of each control step: time (T,) s; x, xd (T, 2); f (T, 2) the sensed force;
-  u (T, 2) the commanded acceleration; f_human (T, 2) the partner's force."""
+  """At the start of each control step, the fields of `sims.Trajectory` (a drop-in):
+  time (T,) s; x, xd (T, 2); f (T, 2) the sensed force; f_raw (T, 2) the same (an ideal
+  sensor, no tare); q (T, 2) the slide joints (= x); tau (T, 2) N the clipped actuator
+  forces; u (T, 2) the commanded acceleration; f_human (T, 2) the partner's force."""
 
   time: jax.Array
   x: jax.Array
   xd: jax.Array
   f: jax.Array
+  f_raw: jax.Array
+  q: jax.Array
+  tau: jax.Array
   u: jax.Array
   f_human: jax.Array
 
 
 class Metrics(NamedTuple):
-  """placement_error, reference_miss, release_tracking: () m at the release (as
-  `sims.Metrics`); tracking_error: () m RMS |x - xbar|; robot_effort: () int |u|^2 dt;
-  human_effort: () int |f_h|^2 dt; peak_force: () N; finite: () bool."""
+  """The fields of `sims.Metrics` (a drop-in): placement_error, reference_miss,
+  release_tracking () m at the release; tracking_error () m RMS |x - xbar|; robot_effort
+  () int |u|^2 dt; human_effort () int |f_h|^2 dt; peak_force () N; saturation () fraction of
+  physics steps at the force limit; ik_error () 0 and ik_ok () True (the start needs no IK:
+  the joints are the position); finite () bool."""
 
   placement_error: jax.Array
   reference_miss: jax.Array
@@ -150,6 +157,9 @@ class Metrics(NamedTuple):
   robot_effort: jax.Array
   human_effort: jax.Array
   peak_force: jax.Array
+  saturation: jax.Array
+  ik_error: jax.Array
+  ik_ok: jax.Array
   finite: jax.Array
 
 
@@ -164,7 +174,7 @@ class _Carry(NamedTuple):
   f_b: jax.Array     # (2,) model (b)'s integrated force
   grip: jax.Array    # (2,) where the partner took the handle
   ok: jax.Array
-  sums: jax.Array    # (3,) robot effort, human effort, peak force
+  sums: jax.Array    # (4,) robot effort, human effort, peak force, saturated steps
   rec: tuple
 
 
@@ -217,6 +227,7 @@ def rollout(env: PlanarEnv, gains: ImpedanceGains, task: Task, human: human_lib.
     zeta = jnp.concatenate([x, xd, c.f_meas])
     u = control.impedance_command(g, zeta)
     tau = osc_force(env, d, u, c.f_meas)
+    saturated = jnp.any(jnp.abs(tau) >= env.force_limit)
     grip = jnp.where(t < human.grasp_time, x, c.grip)
     f_a = human_lib.path_force(human, t, x, xd, grip, task.target_pos)
     f_h = human_lib.applied_force(human, t, f_a, c.f_b)
@@ -229,10 +240,11 @@ def rollout(env: PlanarEnv, gains: ImpedanceGains, task: Task, human: human_lib.
           & (jnp.max(jnp.abs(d_new.qvel)) < env.vel_limit) & jnp.all(jnp.isfinite(f_b)))
     keep = lambda n, o: jnp.where(ok, n, o)  # noqa: E731
     live = ok.astype(dtype)
-    sums = c.sums + live * jnp.stack([jnp.sum(u * u) * dt, jnp.sum(f_h * f_h) * dt, 0.0])
+    sums = c.sums + live * jnp.stack([jnp.sum(u * u) * dt, jnp.sum(f_h * f_h) * dt, 0.0,
+                                      saturated.astype(dtype)])
     sums = sums.at[2].set(jnp.maximum(c.sums[2], live * jnp.linalg.norm(c.f_meas)))
     rec = jax.tree.map(lambda r, n: jnp.where(sub == 0, n, r), c.rec,
-                       (x, xd, c.f_meas, u, f_h))
+                       (x, xd, c.f_meas, tau, u, f_h))
     d_keep = d_new.replace(qpos=keep(d_new.qpos, c.d.qpos), qvel=keep(d_new.qvel, c.d.qvel))
     new = _Carry(d_keep, keep(f_h + noise, c.f_meas), keep(f_b, c.f_b), grip, ok, sums, rec)
     return jax.tree.map(lambda n, o: jnp.asarray(n, o.dtype), new, c), None
@@ -247,11 +259,11 @@ def rollout(env: PlanarEnv, gains: ImpedanceGains, task: Task, human: human_lib.
   d0 = d0.replace(qpos=gains.reference[0, :2].astype(d0.qpos.dtype))
   d0 = jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a,
                     d0)
-  rec0 = (zeros2,) * 5
+  rec0 = (zeros2,) * 6
   carry0 = _Carry(d0, zeros2, zeros2, gains.reference[0, :2], jnp.asarray(True),
-                  jnp.zeros(3, dtype), rec0)
+                  jnp.zeros(4, dtype), rec0)
   xs = (gains, jnp.arange(n_steps), jax.random.split(key, n_steps))
-  last, (x, xd, f, u, f_h) = jax.lax.scan(control_step, carry0, xs)
+  last, (x, xd, f, tau, u, f_h) = jax.lax.scan(control_step, carry0, xs)
   time = jnp.arange(n_steps, dtype=dtype) * env.control_dt
   i_rel = jnp.clip(jnp.round(human.release_time / env.control_dt), 0, n_steps - 1)
   i_rel = i_rel.astype(jnp.int32)
@@ -262,8 +274,9 @@ def rollout(env: PlanarEnv, gains: ImpedanceGains, task: Task, human: human_lib.
       release_tracking=jnp.linalg.norm(x[i_rel] - ref[i_rel]),
       tracking_error=jnp.sqrt(jnp.mean(jnp.sum((x - ref) ** 2, axis=-1))),
       robot_effort=last.sums[0], human_effort=last.sums[1], peak_force=last.sums[2],
-      finite=last.ok)
-  return Result(Trajectory(time, x, xd, f, u, f_h), metrics)
+      saturation=last.sums[3] / (n_steps * env.n_sub), ik_error=jnp.zeros((), dtype),
+      ik_ok=jnp.asarray(True), finite=last.ok)
+  return Result(Trajectory(time, x, xd, f, f, x, tau, u, f_h), metrics)
 
 
 @functools.lru_cache(maxsize=None)

@@ -118,3 +118,38 @@ def test_planar_reproduction_lands_where_the_new_frames_put_it(n_frames, k, n_de
   np.testing.assert_array_less(np.asarray(m.tracking_error), 0.02)
   x = np.asarray(res.traj.x)
   np.testing.assert_array_less(np.linalg.norm(x[:, at(0.27)] - o[:, 0], axis=-1), 0.015)
+
+
+def test_planar_npz_through_the_experiment_stages(tmp_path):
+  """An .npz of planar demos with three frames (D = 7, P = 3) read by `experiments.data`,
+  then EM, `planar_sim.new_frames` / `controllers` / `simulate` and the paper's figures."""
+  from experiments import data as data_lib, paper_checks
+  from sims import planar_sim
+  planar_demos.to_npz(planar_demos.generate(jax.random.PRNGKey(4), 12, n_samples=N_SAMPLES,
+                                            duration=DURATION, n_frames=3), tmp_path / "d.npz")
+  demos = data_lib.from_npz(str(tmp_path / "d.npz"))
+  assert demos.spatial_dim == 2 and demos.A.shape[1] == 3
+  X = tg.to_frames(*(jnp.asarray(a, jnp.float32) for a in (demos.data, demos.A, demos.b)))
+  model, _ = tg.fit(X, tg.init_time_slices(X, 10, reg=1e-4), reg=1e-4, tol=1e-6,
+                    max_iter=100)
+  o_demo, r_demo = demos.frame_poses()
+  origins, rotations = planar_sim.new_frames(jax.random.PRNGKey(5), o_demo, r_demo, 3, 0.03,
+                                             0.2)
+  times = np.arange(int(np.floor(float(demos.data[0, -1, 0]) / CONTROL_DT)) + 1) * CONTROL_DT
+  _, _, gains = planar_sim.controllers(model, origins, rotations, times, 0.01 * np.eye(4),
+                                       dt=CONTROL_DT, cov_floor=(1e-4, 1e-3, 0.25),
+                                       compiler_options=sims.FAST_COMPILE)
+  env = planar.make_env(control_dt=CONTROL_DT)
+  sim = planar_sim.simulate(env, origins, rotations, gains, jax.random.PRNGKey(6),
+                            compiler_options=sims.FAST_COMPILE)
+  m = sim["metrics"]
+  assert bool(np.all(m.finite)) and sim["positions"].shape == (3, len(times), 2)
+  np.testing.assert_array_less(m.placement_error, 0.02)
+  assert set(sim["deviations"]) == {1, 2}
+  pushed = np.max(np.abs(sim["deviations"][1][:, 0])) + np.max(np.abs(sim["deviations"][2][:, 1]))
+  assert pushed > 0.0  # the pulses moved the robot (the figures below need both runs)
+  figs = paper_checks.stiffness_figures(times, np.asarray(gains.stiffness))
+  figs |= paper_checks.deviation_figures(sim["deviations"])
+  assert set(figs) == set(paper_checks.CLAIMS)
+  assert figs["fig6_begin_x2x3_over_x1"].shape == (4,)
+  assert np.all(np.isfinite(figs["fig6_carry_x1_over_x2x3"]))

@@ -1,0 +1,159 @@
+"""The simulation stage of an experiment on the planar robot, shaped as `experiments.simulate`'s.
+
+For planar demonstrations (D = 7) the experiment's stages are those of the WAM's, with these
+in place of the 3-D ones:
+  - `new_frames`: nominal and B randomized frame sets, any d (2-D: an in-plane rotation;
+    3-D: a yaw about the vertical, as `experiments.pipeline.new_frames`);
+  - `controllers`: product (Eqs. 6-8) -> GMR (Eqs. 10-15) -> gains (Eqs. 18-22) per frame
+    set, any D (the library's functions; R is (2d, 2d));
+  - `simulate`: B rollouts for the new frames with partners who follow the reference, the
+    nominal frames unperturbed and pushed per axis (Fig. 7: x1 and the vertical x2), on
+    `sims.planar`; returns the fields of `experiments.simulate.SimResult` by name.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import tpgmm_jax as tg
+from sims import human as human_lib, planar
+from tpgmm_jax.frames import task_frames
+
+
+def rotation_about_vertical(angle: np.ndarray, d: int) -> np.ndarray:
+  """(..., d, d) rotations: in the plane (d = 2), about z (d = 3)."""
+  c, s = np.cos(angle), np.sin(angle)
+  r = np.zeros(np.shape(angle) + (d, d))
+  r[..., 0, 0], r[..., 0, 1], r[..., 1, 0], r[..., 1, 1] = c, -s, s, c
+  if d == 3:
+    r[..., 2, 2] = 1.0
+  return r
+
+
+def new_frames(key: jax.Array, origins: np.ndarray, rotations: np.ndarray, n: int,
+               jitter: float, angle: float) -> tuple[np.ndarray, np.ndarray]:
+  """Nominal frames (the demonstrations' mean origins, the first one's rotations) and n
+  randomized ones: origins offset uniformly by +-jitter m per axis, rotations turned by a
+  uniform +-angle rad (`rotation_about_vertical`).
+
+  Args:
+    origins: (N, P, d), rotations: (N, P, d, d).
+
+  Returns:
+    origins (1 + n, P, d), rotations (1 + n, P, d, d); index 0 is the nominal set.
+  """
+  origins, rotations = np.asarray(origins, np.float64), np.asarray(rotations, np.float64)
+  _, p, d = origins.shape
+  k1, k2 = jax.random.split(key)
+  offset = np.asarray(jax.random.uniform(k1, (n, p, d), minval=-jitter, maxval=jitter))
+  turn = rotation_about_vertical(np.asarray(jax.random.uniform(k2, (n, p), minval=-angle,
+                                                               maxval=angle)), d)
+  o, r = origins.mean(0)[None] + offset, turn @ rotations[0][None]
+  return np.concatenate([origins.mean(0)[None], o]), np.concatenate([rotations[0][None], r])
+
+
+def _controllers(model, origins, rotations, times, cost, dt, cov_floor, mode, feedforward,
+                 coupling, force_gain_bound):
+  def one(o, rot):
+    a, b = task_frames(o, rot)
+    gmm = tg.product(model, a, b)
+    mean, cov = tg.gmr_trajectory(gmm, times)
+    gains = tg.impedance_gains(mean, cov, cost, dt=dt, mode=mode, feedforward=feedforward,
+                               cov_floor=cov_floor, coupling=coupling,
+                               force_gain_bound=force_gain_bound)
+    return gmm, cov, gains
+  return jax.vmap(one)(origins, rotations)
+
+
+def controllers(model: tg.TPGMM, origins, rotations, times, cost, *, dt: float,
+                cov_floor=None, mode: str = "infinite", feedforward: bool = True,
+                coupling: str = "passive", force_gain_bound: float = 1.0,
+                compiler_options: dict | None = None):
+  """Product, GMR and gains for frame sets (B, P, d), (B, P, d, d) at `times` (T,).
+
+  Returns:
+    product GMMs (B leading), GMR covariances (B, T, 3d, 3d), ImpedanceGains (B, T leading).
+  """
+  dtype = model.means.dtype
+  f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+  fn = jax.jit(_controllers, static_argnames=("mode", "feedforward", "coupling",
+                                              "force_gain_bound"),
+               compiler_options=compiler_options)
+  return fn(model, f(origins), f(rotations), f(times), f(cost), f(dt),
+            None if cov_floor is None else f(cov_floor), mode=mode, feedforward=feedforward,
+            coupling=coupling, force_gain_bound=float(force_gain_bound))
+
+
+def partners(key: jax.Array, n_new: int, duration: float, heights, *, optimal: float = 0.0,
+             axes=(1, 2), push_time: float = 0.5, magnitude: float = 10.0, width: float = 0.3,
+             dtype=jnp.float32):
+  """Partners: n_new who follow the reference (`human.partners_following`, its peak height
+  `heights[1:]` m, 1 cm std, the demonstrations' timing lag), then the nominal one unpushed
+  and pushed along each of `axes` (1-based) by `magnitude` N for `width` s at `push_time`
+  (fraction of the duration). Returns HumanParams (n_new + 1 + len(axes) leading)."""
+  base = human_lib.make_human(duration, dim=2, dtype=dtype)
+  sampled = human_lib.partners_following(
+      key, jnp.full(n_new, base.path_start), jnp.full(n_new, base.path_end),
+      jnp.asarray(heights[1:], dtype), duration, reach=1.0, optimal=optimal, dim=2,
+      dtype=dtype)
+  zero = lambda shape: jnp.zeros((n_new,) + shape, dtype)  # noqa: E731
+  sampled = sampled._replace(pulse_start=zero((1,)), pulse_end=zero((1,)),
+                             pulse_force=zero((1, 2)))
+  centre, half = push_time * duration, 0.5 * width
+  pushes = [(0.0, 0.0)] + [tuple(magnitude if i == a - 1 else 0.0 for i in range(2))
+                           for a in axes]
+  nominal = [human_lib.make_human(duration, optimal=optimal, peak_height=float(heights[0]),
+                                  pulses=[(centre - half, centre + half, force)], dim=2,
+                                  dtype=dtype) for force in pushes]
+  stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *nominal)
+  return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), sampled, stacked)
+
+
+def simulate(env: planar.PlanarEnv, origins, rotations, gains, key: jax.Array, *,
+             optimal: float = 0.0, axes=(1, 2), push_time: float = 0.5,
+             magnitude: float = 10.0, width: float = 0.3, n_sample: int = 4,
+             compiler_options: dict | None = None) -> dict:
+  """Rollouts for frames (1 + B, P, 2) / (1 + B, P, 2, 2) (index 0: nominal; frames 0 and 1
+  are the start and target) and gains with the same leading axis.
+
+  Returns:
+    the fields of `experiments.simulate.SimResult` by name: times (T,), positions (B, T, 2),
+    metrics (`planar.Metrics`, numpy, B leading), per_step {"tracking_error": (B, T)},
+    nominal (`planar.Trajectory`, numpy), deviations / pulses / push_forces /
+    push_positions (pushed axis -> (T, 2)), joints (S, T, 2), humans (B leading).
+  """
+  dtype = env.mx.opt.timestep.dtype
+  origins, rotations = np.asarray(origins), np.asarray(rotations)
+  n_new = len(origins) - 1
+  duration = float(np.shape(gains.reference)[1] * env.control_dt)
+  heights = human_lib.reference_height(np.asarray(gains.reference), origins[:, 0],
+                                       origins[:, 1])
+  human = partners(key, n_new, duration, heights, optimal=optimal, axes=axes,
+                   push_time=push_time, magnitude=magnitude, width=width, dtype=dtype)
+  lane = np.concatenate([np.arange(1, n_new + 1), np.zeros(1 + len(axes), int)])
+  f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+  o, r = origins[lane], rotations[lane]
+  task = planar.Task(f(o[:, 0]), f(r[:, 0]), f(o[:, 1]), f(r[:, 1]))
+  g = jax.tree.map(lambda a: f(np.asarray(a)[lane]), gains._replace(riccati=None,
+                                                                    converged=None))
+  g = g._replace(riccati=None, converged=None)
+  keys = jax.random.split(jax.random.fold_in(key, 1), len(lane))
+  res = planar.rollout_batch(env, g, task, human, keys, compiler_options=compiler_options)
+  traj = jax.tree.map(np.asarray, res.traj)
+  metrics = jax.tree.map(lambda v: np.asarray(v)[:n_new], res.metrics)
+  track = np.linalg.norm(traj.x - np.asarray(g.reference)[..., :2], axis=-1)
+  nominal = jax.tree.map(lambda a: a[n_new], traj)
+  t = np.asarray(traj.time[0])
+  dev, pulse, force, pos = {}, {}, {}, {}
+  for i, a in enumerate(axes):
+    li = n_new + 1 + i
+    pushed = jax.tree.map(lambda arr: arr[li], traj)
+    dev[a], force[a], pos[a] = pushed.x - nominal.x, pushed.f_human, pushed.x
+    on = (t[:, None] >= np.asarray(human.pulse_start[li])) & (
+        t[:, None] < np.asarray(human.pulse_end[li]))
+    pulse[a] = on.astype(np.float64) @ np.asarray(human.pulse_force[li], np.float64)
+  return dict(times=t, positions=traj.x[:n_new], metrics=metrics,
+              per_step={"tracking_error": track[:n_new]}, nominal=nominal, deviations=dev,
+              pulses=pulse, push_forces=force, push_positions=pos,
+              joints=traj.q[:min(n_sample, n_new)],
+              humans=jax.tree.map(lambda a: np.asarray(a)[:n_new], human))
