@@ -6,45 +6,17 @@ non-decreasing), and the task frames as `tpgmm_jax.to_frames` takes them: `A` (N
 `demos.path` and what was expected, before anything is computed.
 """
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
 
 from experiments.config import Config, ConfigError
+from sims import demos as sims_demos
 
 MIN_STEPS = 5  # a demonstration of fewer samples is rejected (no trajectory to learn)
 
 
-@dataclasses.dataclass(frozen=True)
-class Demos:
-  """Demonstrations and their frames (numpy arrays).
-
-  Attributes:
-    data: (N, T, D) datapoints `[t; x; xd; f]`.
-    A: (N, P, D, D) or (N, T, P, D, D) frame matrices.
-    b: (N, P, D) or (N, T, P, D) frame offsets.
-    source: where they came from ("sim" or the npz path).
-    extra: whatever else the source provides (e.g. the simulated world poses), by name.
-  """
-
-  data: np.ndarray
-  A: np.ndarray
-  b: np.ndarray
-  source: str
-  extra: dict = dataclasses.field(default_factory=dict)
-
-  @property
-  def spatial_dim(self) -> int:
-    """d, with D = 1 + 3 d."""
-    return (self.data.shape[-1] - 1) // 3
-
-  def frame_poses(self) -> tuple[np.ndarray, np.ndarray]:
-    """Origins (N, P, d) and rotations (N, P, d, d) of the frames at their first step."""
-    d = self.spatial_dim
-    a = self.A if self.A.ndim == 4 else self.A[:, 0]
-    b = self.b if self.b.ndim == 3 else self.b[:, 0]
-    return b[..., 1:1 + d], a[..., 1:1 + d, 1:1 + d]
+Demos = sims_demos.Demos  # the one type of demonstrations (`sims.Demos`)
 
 
 def _fail(key: str, what: str):
@@ -87,7 +59,7 @@ def validate(data, A, b, key: str = "demos.path") -> Demos:
   cond = np.linalg.cond(A.reshape(-1, dim, dim))
   if not np.all(cond < 1e12):
     _fail(key, f"'A' has singular frames (condition number {np.max(cond):.3g})")
-  return Demos(data=data, A=A, b=b, source="npz")
+  return Demos(data=data, A=A, b=b)
 
 
 def from_npz(path: str) -> Demos:
@@ -106,7 +78,7 @@ def from_npz(path: str) -> Demos:
     raise
   except Exception as e:  # zip / pickle / format errors of a file that is not an npz
     _fail("demos.path", f"cannot read {str(file)!r} as .npz ({type(e).__name__}: {e})")
-  return dataclasses.replace(demos, source=str(file))
+  return demos
 
 
 def from_sim(config: Config, key, env) -> Demos:
@@ -114,25 +86,24 @@ def from_sim(config: Config, key, env) -> Demos:
   the config's sizes.
 
   Demonstrations that went unstable in the simulation are dropped (counted in
-  `extra["n_unstable"]`); none left is an error.
+  `Demos.n_dropped`); none left is an error.
   """
   import experiments
-  from sims import demos as sim_demos
 
   c = config.demos
   options = dict(experiments.FAST_COMPILE_OPTIONS) if config.experiment.fast_compile else None
   try:
-    out = sim_demos.generate_demos(env, key, c.n_demos, n_samples=c.n_steps,
+    out = sims_demos.generate_demos(env, key, c.n_demos, n_samples=c.n_steps,
                                    duration=c.duration, compiler_options=options)
   except ValueError as e:
     raise ConfigError(f"demos: {e}") from None
   ok = np.asarray(out.finite, bool)
   if not ok.any():
     raise ConfigError(f"demos: all {len(ok)} simulated demonstrations went unstable")
-  demos = validate(np.asarray(out.data)[ok], np.asarray(out.A)[ok], np.asarray(out.b)[ok],
-                   key="demos")
-  extra = {"n_unstable": int((~ok).sum()), "height": np.asarray(out.height)[ok]}
-  return dataclasses.replace(demos, source="sim", extra=extra)
+  kept = out.select(ok)  # numpy; n_dropped counts the unstable ones
+  validate(kept.data, kept.A, kept.b, key="demos")
+  f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
+  return kept._replace(data=f64(kept.data), A=f64(kept.A), b=f64(kept.b))
 
 
 def load_demos(config: Config, key, env=None) -> Demos:

@@ -105,7 +105,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
 
   metrics = {
       "n_demos": int(demos.data.shape[0]), "n_steps": int(demos.data.shape[1]),
-      "demos_unstable": int(demos.extra.get("n_unstable", 0)),
+      "demos_unstable": int(demos.n_dropped),
       "n_components": int(model.means.shape[0]),
       "em": {"n_iter": int(info.n_iter), "converged": bool(info.converged),
              "log_likelihood": float(np.asarray(info.log_likelihood)[int(info.n_iter) - 1]),

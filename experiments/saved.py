@@ -92,5 +92,5 @@ def load(path) -> Saved:
   gains = None
   if all(f"gains_{f}" in arrays for f in tg.ImpedanceGains._fields):
     gains = tg.ImpedanceGains(**{f: arrays[f"gains_{f}"] for f in tg.ImpedanceGains._fields})
-  return Saved(demos=dataclasses.replace(demos, source=str(file)), model=model, info=info,
+  return Saved(demos=demos, model=model, info=info,
                bic=float(arrays["bic"]), times=arrays["times"], gains=gains)

@@ -77,11 +77,13 @@ _TEACHING = control.OSCConfig(shape_inertia=False)
 
 
 class Demos(NamedTuple):
-  """N demonstrations of T samples.
+  """N demonstrations of T samples: the one type of demonstrations, simulated (every field)
+  or recorded (`experiments.data`: data, A, b only; the rest None).
 
   Attributes:
-    data: (N, T, 10) `[t, x, xd, f]`.
-    A: (N, P, 10, 10), b: (N, P, 10): task frames (P = 2: start, target), Section VI-A.
+    data: (N, T, D) `[t, x, xd, f]` (D = 1 + 3 d; 10 for the WAM).
+    A: (N, P, D, D) or (N, T, P, D, D), b: (N, P, D) or (N, T, P, D): task frames (P = 2:
+      start, target), Section VI-A.
     tasks: Task with (N, 3) / (N, 3, 3) fields.
     humans: HumanParams of the partners (N leading axis).
     plan: (N, T, 3) the teacher's intended path at the samples.
@@ -89,18 +91,41 @@ class Demos(NamedTuple):
     finite: (N,) bool, False when a demonstration went unstable.
     teacher: TeacherParams of the N plans (N leading axis).
     variability: the resolved `Variability` the demonstrations were drawn with.
+    n_dropped: how many demonstrations `select` left out before these (unstable ones).
   """
 
   data: jax.Array
   A: jax.Array
   b: jax.Array
-  tasks: tasks_lib.Task
-  humans: human_lib.HumanParams
-  plan: jax.Array
-  height: jax.Array
-  finite: jax.Array
+  tasks: tasks_lib.Task | None = None
+  humans: human_lib.HumanParams | None = None
+  plan: jax.Array | None = None
+  height: jax.Array | None = None
+  finite: jax.Array | None = None
   teacher: object = None
   variability: object = None
+  n_dropped: int = 0
+
+  @property
+  def spatial_dim(self) -> int:
+    """d, with D = 1 + 3 d."""
+    return (self.data.shape[-1] - 1) // 3
+
+  def frame_poses(self):
+    """Origins (N, P, d) and rotations (N, P, d, d) of the frames at their first step."""
+    d = self.spatial_dim
+    a = self.A if self.A.ndim == 4 else self.A[:, 0]
+    b = self.b if self.b.ndim == 3 else self.b[:, 0]
+    return b[..., 1:1 + d], a[..., 1:1 + d, 1:1 + d]
+
+  def select(self, keep) -> "Demos":
+    """The demonstrations where `keep` (N,) bool holds (numpy); `n_dropped` counts the rest."""
+    keep = np.asarray(keep, bool)
+    take = lambda a: np.asarray(a)[keep]  # noqa: E731
+    per_demo = {k: None if v is None else jax.tree.map(take, v) for k, v in self._asdict().items()
+                if k not in ("variability", "n_dropped")}
+    return Demos(**per_demo, variability=self.variability,
+                 n_dropped=self.n_dropped + int((~keep).sum()))
 
 
 class Variability(NamedTuple):

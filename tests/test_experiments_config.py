@@ -178,3 +178,16 @@ def test_good_npz_validates_with_time_varying_frames():
   assert origins.shape == (2, 2, 3) and rotations.shape == (2, 2, 3, 3)
   with pytest.raises(ConfigError, match="'b' must be"):
     data.validate(z["data"], a, z["b"])
+
+
+def test_one_demos_type_for_recorded_and_simulated_demonstrations():
+  import sims
+  from experiments import data
+  z = _good_npz()
+  demos = data.validate(z["data"], z["A"], z["b"])
+  assert data.Demos is sims.Demos and isinstance(demos, sims.Demos)
+  assert demos.tasks is None and demos.n_dropped == 0
+  kept = demos.select([False, True])
+  assert kept.data.shape == (1, 20, 10) and kept.A.shape == (1, 2, 10, 10)
+  np.testing.assert_array_equal(kept.data[0], z["data"][1])
+  assert kept.n_dropped == 1 and kept.select([True]).n_dropped == 1
