@@ -175,14 +175,25 @@ class Variability(NamedTuple):
 
   @classmethod
   def from_keys(cls, keys: dict) -> "Variability":
-    """From a mapping of field -> value where an empty sequence means the default (None);
-    unknown names raise ValueError listing the fields (for configs)."""
+    """From a mapping of field -> value (for configs): an empty sequence means the default
+    (None), a one-element sequence of a scalar field its value; (lo, hi) fields take pairs.
+
+    Raises:
+      ValueError: unknown names (listing the fields) or sequences of the wrong length.
+    """
     bad = sorted(set(keys) - set(cls._fields))
     if bad:
       raise ValueError(f"variability: unknown {bad}; expected some of {list(cls._fields)}")
-    empty = lambda v: isinstance(v, (tuple, list)) and len(v) == 0  # noqa: E731
-    return cls(**{k: (None if empty(v) else tuple(v) if isinstance(v, list) else v)
-                  for k, v in keys.items()})
+    out = {}
+    for k, v in keys.items():
+      if isinstance(v, (tuple, list)):
+        pair = k in ("height", "partner_lag")
+        if len(v) not in ((0, 2) if pair else (0, 1)):
+          want = "[] or [lo, hi]" if pair else "[] or [value]"
+          raise ValueError(f"variability.{k}: expected {want}, got {list(v)}")
+        v = None if not v else tuple(map(float, v)) if pair else float(v[0])
+      out[k] = v
+    return cls(**out)
 
 
 def _offsets(reach: float, v: Variability):

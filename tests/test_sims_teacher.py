@@ -92,5 +92,9 @@ def test_bad_variability_is_rejected_before_tracing():
                         variability=demos_lib.Variability(height=(0.2, 0.1)))
   with pytest.raises(ValueError, match="unknown"):
     demos_lib.Variability.from_keys({"lateral": 0.01, "heigth": (0.1, 0.2)})
-  v = demos_lib.Variability.from_keys({"lateral": 0.01, "height": [], "partner_lag": [0, 0.2]})
+  v = demos_lib.Variability.from_keys({"lateral": 0.01, "height": [], "partner_lag": [0, 0.2],
+                                       "approach_timing": [0.3], "carry_timing": []})
   assert v.height is None and v.partner_lag == (0, 0.2) and v.lateral == 0.01
+  assert v.approach_timing == 0.3 and v.carry_timing is None
+  with pytest.raises(ValueError, match="approach_timing"):
+    demos_lib.Variability.from_keys({"approach_timing": [0.1, 0.2]})
