@@ -93,8 +93,13 @@ def from_sim(config: Config, key, env) -> Demos:
   c = config.demos
   options = dict(experiments.FAST_COMPILE_OPTIONS) if config.experiment.fast_compile else None
   try:
+    # The teacher's sources of variability (`sims.demos.Variability`), from the [demos] keys
+    # of the same names where the config has them.
+    variability = sims_demos.Variability.from_keys(
+        {k: getattr(c, k) for k in sims_demos.Variability._fields if hasattr(c, k)})
     out = sims_demos.generate_demos(env, key, c.n_demos, n_samples=c.n_steps,
-                                   duration=c.duration, compiler_options=options)
+                                   duration=c.duration, variability=variability,
+                                   compiler_options=options)
   except ValueError as e:
     raise ConfigError(f"demos: {e}") from None
   ok = np.asarray(out.finite, bool)
