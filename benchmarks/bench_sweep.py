@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 from experiments import config as config_lib, pipeline, progress, record  # noqa: E402
 from experiments import sweep, tune  # noqa: E402
 
-SMOKE_COMMON = ("rollout.robot=arm3", "demos.n_demos=3", "demos.n_steps=40",
+SMOKE_COMMON = ("rollout.robot=arm3", "demos.n_demos=3", "demos.n_steps=50",
                 "demos.duration=1.0", "rollout.physics_dt=0.01", "rollout.control_dt=0.05",
                 "rollout.frame_jitter=0.01", "rollout.angle_jitter=0.05", "model.max_iter=20")
 SMOKE_SWEEP = SMOKE_COMMON + ("sweep.r_scales=[0.05, 0.5]", "sweep.ratios=[1.0, 10.0]",
@@ -117,11 +117,13 @@ def bench_tune(args) -> list[tuple]:
   config, _ = config_lib.load("tune", sets)
   if config.experiment.dtype == "float64":
     jax.config.update("jax_enable_x64", True)
+  # the resolved Context where tune takes one (config.KINDS), else the Config
+  ctx = pipeline.resolve(config) if config_lib.KINDS["tune"].takes_context else config
   t0 = time.perf_counter()
-  m = tune.run(config, tempfile.mkdtemp(prefix="bench-tune-"), *_quiet())
+  m = tune.run(ctx, tempfile.mkdtemp(prefix="bench-tune-"), *_quiet())
   wall = time.perf_counter() - t0
   # Baseline: a forward evaluation of the same training batch with the same compiled parts.
-  st = tune.setup(config, progress.Progress(quiet=True))
+  st = tune.setup(ctx, progress.Progress(quiet=True))
   tuner, model, train = st.tuner, st.model, st.train
   dtype = jnp.dtype(config.experiment.dtype)
   cost = tune.PAPER_R * jnp.eye(6, dtype=dtype)
