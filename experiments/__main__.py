@@ -19,6 +19,7 @@ import tpgmm_jax  # noqa: F401  (sets the jaxlib 0.10 CPU flag before jax starts
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -62,14 +63,20 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def describe_configs() -> list[str]:
-  """One line per shipped config: its name and the first line of its leading comment."""
+  """One line per shipped config: its name and the first sentence of its leading comment."""
   lines = []
   for path in sorted(config_lib.CONFIG_DIR.glob("*.toml")):
-    first = next((l.lstrip("# ").strip() for l in path.read_text().splitlines()
-                  if l.startswith("#") and l.strip("# ")), "")
-    if first.startswith(f"{path.stem}:"):
-      first = first[len(path.stem) + 1:].strip()
-    lines.append(f"{path.stem:<12} {first}")
+    words = []
+    for line in path.read_text().splitlines():
+      if not line.startswith("#"):
+        break
+      words += line.lstrip("#").split()
+      if line.rstrip().endswith("."):
+        break
+    text = " ".join(words)
+    if text.startswith(f"{path.stem}:"):
+      text = text[len(path.stem) + 1:].strip()
+    lines.append(f"{path.stem:<12} {re.split(r'[.] +(?=[A-Z])', text)[0].rstrip('.')}")
   return lines
 
 

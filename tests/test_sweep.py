@@ -211,3 +211,16 @@ def test_too_many_devices_is_a_config_error():
   with pytest.raises(ConfigError, match="sweep.n_devices"):
     sweep.run(pipeline.resolve(tiny_config("sweep.n_devices=64")), tempfile.mkdtemp(),
               record.Tee([]), progress.Progress(quiet=True))
+
+
+def test_sweep_through_the_api_writes_its_folder(tmp_path):
+  """`experiments.run` on the tiny sweep's Config (the same compiled program): the folder
+  holds what a sweep writes, and the run reports the same best point."""
+  import experiments
+  config, metrics, _, _ = tiny_sweep()
+  m = experiments.run(config, out=tmp_path / "sweep")
+  assert sorted(p.name for p in (tmp_path / "sweep").iterdir()) == [
+      "config.toml", "metrics.json", "sweep.csv"]
+  assert m["n_ranked"] + m["n_not_ranked"] == 4
+  assert m["best_grid_index"] == metrics["best_grid_index"]
+  assert m["ci_method"].startswith("percentile bootstrap")
