@@ -93,6 +93,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   origins, rotations = pipeline.new_frames(ctx.keys["frames"], *demos.frame_poses(),
                                            ro.n_rollouts, ro.frame_jitter, ro.angle_jitter,
                                            sm=env.sm)
+  pipeline.check_reach(env, origins, rotations)
   times = pipeline.control_times(demos, ro.control_dt)
   ev = pipeline.Evaluator.from_config(config, times, env)
   with progress.stage("controllers (GMR, CARE)"):

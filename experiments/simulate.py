@@ -108,11 +108,11 @@ def run(config: Config, env: sims.Env, origins, rotations, times, gains, key) ->
   g = jax.tree.map(lambda a: a[lane], gains)._replace(riccati=None, converged=None)
   keys = jax.random.split(jax.random.fold_in(key, 1), len(lane))
   options = dict(experiments.FAST_COMPILE_OPTIONS) if config.experiment.fast_compile else None
-  try:
+  try:  # the frames were checked (pipeline.check_reach); this is any other input problem
     res = sims.rollout_batch(env, g, task, human, keys, compiler_options=options,
                              finite_gains=False)
   except ValueError as e:
-    raise ConfigError(f"rollout.frame_jitter: new frames out of the robot's reach ({e})") from None
+    raise ConfigError(f"rollout: {e}") from None
   traj = jax.tree.map(np.asarray, res.traj)
   metrics = jax.tree.map(lambda v: np.asarray(v)[:n_new], res.metrics)
   ref = np.asarray(g.reference)
