@@ -93,10 +93,8 @@ def _per_point_rate(config, n_points: int) -> float:
   demos = pipeline.demonstrations(ctx)
   grid, times, origins, rotations, humans, keys = sweep.prepare(ctx, demos)
   ev = pipeline.Evaluator.from_config(config, times, ctx.env)
-  program = sweep.make_program(
-      ev, n_devices=pipeline.check_devices(config.sweep.n_devices, "sweep.n_devices"),
-      k_max=int(grid.k_values.max()), max_iter=config.model.max_iter,
-      chunk_size=config.sweep.chunk_size or None)
+  program = sweep.program_for(  # the sweep's own jitted program, here called per point
+      config, ev, pipeline.check_devices(config.sweep.n_devices, "sweep.n_devices"))
   full = sweep.arguments(ctx, demos, grid, origins, rotations, humans, keys)
 
   def point(g):  # the full arguments with the grid reduced to point g (K and R)
