@@ -103,8 +103,9 @@ def _sinks(config: Config, name: str, stage: Path, spawn: bool, connect: str | N
   if connect:
     host, port = record.parse_url(connect)
     if not record.reachable(host, port):
+      instead = "writes recording.rrd instead" if config.record.enabled else "records nothing"
       warn(f"--connect: no Rerun viewer answered at {host}:{port} within "
-           f"{record.CONNECT_TIMEOUT_S:g} s; the run goes on and writes recording.rrd instead")
+           f"{record.CONNECT_TIMEOUT_S:g} s; the run goes on and {instead}")
       connect = None
   if config.record.enabled or spawn or connect:
     sinks.append(record.Recorder(
