@@ -17,6 +17,9 @@ As brax's `acting.py` serves every agent the same unroll and evaluator, this mod
 
 A kind's `run(ctx, out_dir, recorder, progress)` gets the `Context` built at the entry point
 (`experiments.api.run`) and passes its objects down; nothing here rebuilds the env or the keys.
+The Evaluator needs the control times, which the demonstrations give: each kind builds it
+once, from the Context's env, right after loading them (`Evaluator.from_config(config,
+times, ctx.env)`).
 """
 
 import dataclasses
