@@ -57,6 +57,13 @@ def test_mostly_unstable_run_says_so_and_exits_nonzero(tmp_path, capsys, monkeyp
   assert code == 0 and "FAILED" not in out + err
 
 
+def test_failed_verdict_for_reproductions_and_sweeps():
+  assert report.failed({"rollouts_not_finite": 1, "n_rollouts": 2}).startswith("1 of 2")
+  assert report.failed({"rollouts_not_finite": 15, "n_rollouts_total": 32}) is None
+  assert report.failed({"rollouts_not_finite": 16, "n_rollouts_total": 32}).startswith("16 of 32")
+  assert report.failed({"objective_history": [1.0]}) is None  # no rollout counts: no verdict
+
+
 def test_summary_gives_units():
   text = report.summary("x", "runs/x", {
       "kind": "paper", "seed": 1, "wall_s": 3.0, "n_rollouts": 4,
