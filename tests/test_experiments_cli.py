@@ -141,3 +141,19 @@ def test_no_experiment_kind_imports_another(kind):
     elif isinstance(node, ast.Import):
       imported |= {a.name.split(".")[1] for a in node.names if a.name.startswith("experiments.")}
   assert not imported & (set(KINDS) - {kind}), imported
+
+
+def test_rollout_statistics_come_from_sims_summarize():
+  """reproduce's per-metric {mean, std, max} and counts are `sims.summarize`'s, over the
+  valid rollouts only (an unstable one and one that missed its start are left out)."""
+  import numpy as np
+  import sims
+  from experiments import reproduce
+  v = np.array([1.0, 2.0, 4.0, 100.0])
+  fields = {f: v.copy() for f in sims.Metrics._fields}
+  fields.update(finite=np.array([True, True, True, False]),
+                ik_ok=np.array([True, True, False, True]))
+  out = reproduce.rollout_statistics(sims.Metrics(**fields))
+  assert (out["n_rollouts"], out["rollouts_not_finite"], out["rollouts_ik_failed"]) == (4, 1, 1)
+  assert out["placement_error"] == {"mean": 1.5, "std": 0.5, "max": 2.0}
+  assert "finite" not in out and "ik_ok" not in out
