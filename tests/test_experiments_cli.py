@@ -157,3 +157,18 @@ def test_rollout_statistics_come_from_sims_summarize():
   assert (out["n_rollouts"], out["rollouts_not_finite"], out["rollouts_ik_failed"]) == (4, 1, 1)
   assert out["placement_error"] == {"mean": 1.5, "std": 0.5, "max": 2.0}
   assert "finite" not in out and "ik_ok" not in out
+
+
+def test_evaluator_from_config_carries_every_control_key():
+  """One way to build the Evaluator (sweep, tune and bench_sweep all use it): every
+  `impedance_gains` setting of [control] reaches it (a hand-built copy once missed
+  cov_floor), and the env passed in is the one used (not rebuilt)."""
+  from experiments import pipeline
+  config, _ = config_lib.load("quickstart", (
+      "rollout.robot=arm3", "control.cov_floor=[1e-3, 2e-3, 0.5]", "control.coupling=full",
+      "control.force_gain_bound=0.5", "control.horizon=finite", "control.feedforward=false"))
+  env = pipeline.make_env(config)
+  ev = pipeline.Evaluator.from_config(config, [0.0, 0.01, 0.02], env)
+  assert ev.env is env and ev.times == (0.0, 0.01, 0.02)
+  assert ev.cov_floor == (1e-3, 2e-3, 0.5) and ev.coupling == "full"
+  assert ev.force_gain_bound == 0.5 and ev.mode == "finite" and ev.feedforward is False
