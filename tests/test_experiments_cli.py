@@ -172,3 +172,14 @@ def test_evaluator_from_config_carries_every_control_key():
   assert ev.env is env and ev.times == (0.0, 0.01, 0.02)
   assert ev.cov_floor == (1e-3, 2e-3, 0.5) and ev.coupling == "full"
   assert ev.force_gain_bound == 0.5 and ev.mode == "finite" and ev.feedforward is False
+
+
+def test_bad_saved_model_is_a_one_line_error(tmp_path, capsys):
+  import numpy as np
+  np.savez(tmp_path / "model.npz", means=np.zeros((2, 2, 10)))
+  for path, message in ((tmp_path / "nope.npz", "no such file"),
+                        (tmp_path / "model.npz", "is not a saved model (lacks demos_data")):
+    code, _, err = run_cli(["run", "quickstart", "--out", str(tmp_path / "o"), "--set",
+                            f"model.path={path}"], capsys)
+    assert code == 2 and err.count("\n") == 1 and f"model.path: " in err and message in err, err
+  assert not (tmp_path / "o").exists()

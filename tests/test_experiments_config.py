@@ -89,6 +89,8 @@ def test_frozen():
     ("[experiment]\nkind = \"quickstart\"\n[sweep]\nn_rollouts = 3\n",
      "sweep: section not used by experiment.kind = 'quickstart'"),
     ("[demos]\nsource = \"npz\"\n", "demos.path: required"),
+    ("[experiment]\nkind = \"sweep\"\n[model]\npath = \"run/model.npz\"\n",
+     "model.path: not used by sweeps"),
     ("[rollout]\nphysics_dt = 0.01\ncontrol_dt = 0.001\n", "rollout.control_dt: expected >="),
     ("[model\n", "invalid TOML"),
 ])
