@@ -32,7 +32,8 @@ reproductions (new frames, several seeds); `summarize` reports, per claim, the m
 bootstrap confidence interval (resampling seeds, then reproductions within a seed: the
 reproductions of one seed share a model), the fraction of reproductions in which the claim
 holds with its Wilson interval, and a verdict: "holds" when the interval of the median lies
-above 1, "fails" when below, "undecided" otherwise. `describe` states each in words.
+above 1, "fails" when below, "undecided" otherwise ("too few" under `MIN_REPRODUCTIONS`).
+`claims` does it for a run's batch; `describe` states each claim in words.
 """
 
 import math
@@ -40,6 +41,7 @@ import math
 import numpy as np
 
 DEVIATION_RESOLUTION = 1e-3  # m: deviations below count as this
+MIN_REPRODUCTIONS = 3        # fewer: no interval, verdict "too few"
 STIFFNESS_RESOLUTION = 1.0   # 1/s^2: K^P diagonals below count as this
 
 # name -> (figure, the claim in words, how the figure is measured)
@@ -208,7 +210,7 @@ def summarize(figures: dict[str, np.ndarray], groups: np.ndarray | None = None, 
   Returns:
     name -> {"figure", "claim", "measure", "n", "n_invalid", "median", "ci" [lo, hi],
     "holds" (count of ratios > 1), "fraction", "fraction_ci" [lo, hi], "verdict"
-    ("holds" | "fails" | "undecided"), "confidence", "value" (the median), "pass"
+    ("holds" | "fails" | "undecided" | "too few"), "confidence", "value" (the median), "pass"
     (verdict == "holds")}.
   """
   out = {}
@@ -219,13 +221,36 @@ def summarize(figures: dict[str, np.ndarray], groups: np.ndarray | None = None, 
     med, lo, hi = bootstrap_median(v[ok], None if g is None else g[ok],
                                    confidence=confidence, n_boot=n_boot, seed=seed)
     k, n = int(np.sum(v[ok] > 1.0)), int(ok.sum())
-    verdict = "holds" if lo > 1.0 else "fails" if hi < 1.0 else "undecided"
+    if n < MIN_REPRODUCTIONS:  # no spread to speak of
+      lo = hi = math.nan
+    verdict = ("too few" if n < MIN_REPRODUCTIONS else "holds" if lo > 1.0
+               else "fails" if hi < 1.0 else "undecided")
     figure, claim, measure = CLAIMS.get(name, ("", name, ""))
     out[name] = {"figure": figure, "claim": claim, "measure": measure, "n": n,
                  "n_invalid": int((~ok).sum()), "median": med, "ci": [lo, hi], "holds": k,
                  "fraction": k / n if n else math.nan,
                  "fraction_ci": list(wilson_interval(k, n, confidence)), "verdict": verdict,
                  "confidence": confidence, "value": med, "pass": verdict == "holds"}
+  return out
+
+
+def claims(times: np.ndarray, stiffness: np.ndarray, deviations: dict | None = None,
+           groups: np.ndarray | None = None, **kwargs) -> dict:
+  """`summarize` of every claim over a batch of reproductions.
+
+  Args:
+    times: (T,). stiffness: (B, T, d, d) `K^P` of B reproductions (e.g. the nominal and
+      the new frame sets of one run). deviations: pushed axis -> (B', T, d) or (T, d)
+      deviations of pushed reproductions (`deviation_figures`); None: no Fig. 7.
+    groups: (B,) seed of each stiffness reproduction (clustered bootstrap); the deviations
+      are taken as one group per reproduction.
+    kwargs: `summarize`'s (confidence, n_boot, seed).
+  """
+  out = summarize({k: v.reshape(-1) for k, v in stiffness_figures(times, stiffness).items()},
+                  groups, **kwargs)
+  if deviations:
+    figs = {k: np.atleast_1d(v) for k, v in deviation_figures(deviations).items()}
+    out |= summarize(figs, **kwargs)
   return out
 
 

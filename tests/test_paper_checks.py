@@ -112,3 +112,19 @@ def test_planar_figures_read_x2_as_the_vertical():
   dev[1][20, 0], dev[2][25, 1] = 2e-3, -8e-3
   assert pc.deviation_figures(dev)["fig7_mid_deviation_x3_over_x1"] == pytest.approx(4.0)
   assert pc.deviation_figures({1: dev[1], 3: dev[2]}) == {}
+
+
+def test_claims_over_a_batch_of_reproductions():
+  times, k = _stiffness([2.0, 8.0, 6.0], [50.0, 10.0, 20.0], [4.0, 3.0, 12.0])
+  batch = np.stack([k * s for s in (0.5, 1.0, 2.0, 4.0)])  # the ratios do not move
+  dev = {1: np.zeros((101, 3)), 3: np.zeros((101, 3))}
+  dev[1][50, 0], dev[3][50, 2] = 2e-3, 1e-2
+  out = pc.claims(times, batch, dev)
+  assert out["fig6_begin_x2x3_over_x1"]["n"] == 4
+  assert out["fig6_begin_x2x3_over_x1"]["median"] == pytest.approx(3.0)
+  assert out["fig6_end_x2x3_over_x1"]["verdict"] == "fails"
+  fig7 = out["fig7_mid_deviation_x3_over_x1"]
+  assert fig7["n"] == 1 and fig7["median"] == pytest.approx(5.0)
+  assert fig7["verdict"] == "too few" and not fig7["pass"] and math.isnan(fig7["ci"][0])
+  assert "[TOO FEW]" in pc.describe({"x": fig7})[0]
+  assert set(pc.claims(times, batch)) == set(list(pc.CLAIMS)[:3])
