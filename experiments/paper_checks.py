@@ -256,6 +256,10 @@ def claims(times: np.ndarray, stiffness: np.ndarray, deviations: dict | None = N
 
 def describe(summary: dict) -> list[str]:
   """One sentence per claim of a `summarize` result."""
+  def num(v, scale=1.0, fmt=".3g"):  # NaN, or None after JSON: "n/a"
+    ok = v is not None and math.isfinite(v)
+    return format(scale * v, fmt) if ok else "n/a"
+
   lines = []
   for name, s in summary.items():
     pct = int(round(100 * s["confidence"]))
@@ -263,7 +267,7 @@ def describe(summary: dict) -> list[str]:
     flo, fhi = s["fraction_ci"]
     lines.append(
         f"[{s['verdict'].upper()}] {s['figure']}: {s['claim']}. {s['measure']}: median "
-        f"{s['median']:.3g} ({pct} % CI {lo:.3g} to {hi:.3g}); > 1 in {s['holds']} of "
-        f"{s['n']} reproductions ({100 * s['fraction']:.0f} %, {pct} % CI "
-        f"{100 * flo:.0f} to {100 * fhi:.0f} %) [{name}]")
+        f"{num(s['median'])} ({pct} % CI {num(lo)} to {num(hi)}); > 1 in {s['holds']} of "
+        f"{s['n']} reproductions ({num(s['fraction'], 100, '.0f')} %, {pct} % CI "
+        f"{num(flo, 100, '.0f')} to {num(fhi, 100, '.0f')} %) [{name}]")
   return lines

@@ -24,7 +24,7 @@ UNITS = {
     "min_coupled_stiffness": "1/s^2", "max_spectral_radius": "unitless (< 1: stable)",
     "partner_stiffness": "N/m", "partner_damping": "N s/m", "physics_dt": "s",
 }
-_SKIP = ("paper_checks", "kind", "seed", "timings_s", "grid", "evaluation")
+_SKIP = ("paper_checks", "paper_claims", "kind", "seed", "timings_s", "grid", "evaluation")
 
 
 def jsonable(value):
@@ -91,4 +91,9 @@ def summary(name: str, out_dir, metrics: dict) -> str:
                  f"{len(checks)} pass):")
     for key, c in checks.items():
       lines.append(f"    [{'PASS' if c['pass'] else 'FAIL'}] {key:<44} {_fmt(c['value'])}")
+  claims = metrics.get("paper_claims")
+  if claims:
+    from experiments import paper_checks
+    lines.append("  the paper's claims over the run's reproductions (median, interval, fraction):")
+    lines += [f"    {line}" for line in paper_checks.describe(claims)]
   return "\n".join(lines)
