@@ -8,7 +8,9 @@ in place of the 3-D ones:
     set, any D (the library's functions; R is (2d, 2d));
   - `simulate`: B rollouts for the new frames with partners who follow the reference, the
     nominal frames unperturbed and pushed per axis (Fig. 7: x1 and the vertical x2), on
-    `sims.planar`; returns the fields of `experiments.simulate.SimResult` by name.
+    `sims.planar`; returns the fields of `experiments.simulate.SimResult` by name;
+  - `to_world`, `to_world_rotation`: the plane's (x1, x2) as the world's (x, z), for views
+    and recordings written for 3-D.
 """
 
 import jax
@@ -157,3 +159,20 @@ def simulate(env: planar.PlanarEnv, origins, rotations, gains, key: jax.Array, *
               pulses=pulse, push_forces=force, push_positions=pos,
               joints=traj.q[:min(n_sample, n_new)],
               humans=jax.tree.map(lambda a: np.asarray(a)[:n_new], human))
+
+
+def to_world(x: np.ndarray) -> np.ndarray:
+  """(..., 2) planar positions (or velocities, forces) -> (..., 3) world (x1, 0, x2)."""
+  x = np.asarray(x)
+  return np.stack([x[..., 0], np.zeros_like(x[..., 0]), x[..., 1]], axis=-1)
+
+
+def to_world_rotation(r: np.ndarray) -> np.ndarray:
+  """(..., 2, 2) in-plane rotations -> (..., 3, 3) world rotations about the y axis with the
+  same action on (x, z): `to_world(r @ v) == to_world_rotation(r) @ to_world(v)`."""
+  r = np.asarray(r)
+  out = np.zeros(r.shape[:-2] + (3, 3), r.dtype)
+  out[..., 0, 0], out[..., 0, 2] = r[..., 0, 0], r[..., 0, 1]
+  out[..., 2, 0], out[..., 2, 2] = r[..., 1, 0], r[..., 1, 1]
+  out[..., 1, 1] = 1.0
+  return out

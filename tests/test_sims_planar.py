@@ -153,3 +153,17 @@ def test_planar_npz_through_the_experiment_stages(tmp_path):
   assert set(figs) == set(paper_checks.CLAIMS)
   assert figs["fig6_begin_x2x3_over_x1"].shape == (4,)
   assert np.all(np.isfinite(figs["fig6_carry_x1_over_x2x3"]))
+
+
+def test_planar_to_world_keeps_the_action():
+  from sims import planar_sim
+  rng = np.random.default_rng(0)
+  r = np.asarray(planar.rot2(jnp.asarray(rng.uniform(-1, 1, 5))), np.float64)
+  v = rng.normal(size=(5, 2))
+  lhs = planar_sim.to_world(np.einsum("nij,nj->ni", r, v))
+  rhs = np.einsum("nij,nj->ni", planar_sim.to_world_rotation(r), planar_sim.to_world(v))
+  np.testing.assert_allclose(lhs, rhs, atol=1e-12)
+  w = planar_sim.to_world_rotation(r)
+  np.testing.assert_allclose(w @ np.swapaxes(w, -1, -2), np.broadcast_to(np.eye(3), w.shape),
+                             atol=1e-12)
+  np.testing.assert_allclose(np.linalg.det(w), 1.0, atol=1e-12)
