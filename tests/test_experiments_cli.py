@@ -120,7 +120,8 @@ def test_progress_draws_stage_lines_without_a_terminal():
 
 def test_importing_the_simulation_prints_nothing_on_stdout():
   proc = subprocess.run([sys.executable, "-c", "import sims, experiments.pipeline"],
-                        capture_output=True, text=True, timeout=300)
+                        capture_output=True, text=True, timeout=300,
+                        cwd=Path(__file__).resolve().parent.parent)
   assert proc.returncode == 0, proc.stderr
   assert proc.stdout == ""
 
