@@ -48,7 +48,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments import config as config_lib, data as data_lib, pipeline, tune  # noqa: E402
+from experiments import config as config_lib, pipeline, tune  # noqa: E402
 
 
 def main() -> None:
@@ -58,9 +58,9 @@ def main() -> None:
   if config.experiment.dtype == "float64":
     jax.config.update("jax_enable_x64", True)
   dtype = jnp.dtype(config.experiment.dtype)
-  ks = pipeline.keys(config.experiment.seed)
-  demos = data_lib.load_demos(config, ks["demos"])
-  _, model, _, _ = pipeline.learn(config, demos, ks["init"])
+  ctx = pipeline.resolve(config)
+  demos = pipeline.demonstrations(ctx)
+  _, model, _, _ = pipeline.learn(config, demos, ctx.keys["init"])
   times, batch, _, _, _ = tune.prepare(config, demos)
   ev, _ = tune.cached_tuner(config, tuple(float(x) for x in times), 1)
   cost = tune.PAPER_R * jnp.eye(6, dtype=dtype)

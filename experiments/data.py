@@ -111,13 +111,9 @@ def from_sim(config: Config, key, env) -> Demos:
   return kept._replace(data=f64(kept.data), A=f64(kept.A), b=f64(kept.b))
 
 
-def load_demos(config: Config, key, env=None) -> Demos:
+def load_demos(config: Config, key, env) -> Demos:
   """The demonstrations the config asks for; `key` (a PRNG key) seeds the simulated teacher
-  on `env` (the run's `sims.Env`; default: `pipeline.make_env(config)`, for callers without
-  a Context)."""
+  on `env` (the run's `sims.Env`, `pipeline.Context.env`)."""
   if config.demos.source == "npz":
     return from_npz(config.demos.path)
-  if env is None:
-    from experiments import pipeline
-    env = pipeline.make_env(config)
   return from_sim(config, key, env)
