@@ -184,3 +184,33 @@ def test_bad_saved_model_is_a_one_line_error(tmp_path, capsys):
                             f"model.path={path}"], capsys)
     assert code == 2 and err.count("\n") == 1 and f"model.path: " in err and message in err, err
   assert not (tmp_path / "o").exists()
+
+
+def test_staged_output_is_all_or_nothing(tmp_path):
+  """`outputs.staged`: an interrupted run leaves a reused folder as it was (no staging
+  folder either); a finished one replaces this tool's files only, with the usual mode."""
+  import os
+  from experiments import outputs
+  out = tmp_path / "run"
+  out.mkdir()
+  (out / "metrics.json").write_text("old")
+  (out / "fig7_perturbations.png").write_text("old")
+  (out / "notes.txt").write_text("mine")
+  with pytest.raises(KeyboardInterrupt):
+    with outputs.staged(out) as stage:
+      (stage / "metrics.json").write_text("half")
+      raise KeyboardInterrupt
+  assert sorted(p.name for p in out.iterdir()) == ["fig7_perturbations.png", "metrics.json",
+                                                   "notes.txt"]
+  assert (out / "metrics.json").read_text() == "old"
+  with outputs.staged(out) as stage:
+    (stage / "metrics.json").write_text("new")
+  assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "notes.txt"]
+  assert (out / "metrics.json").read_text() == "new"
+  fresh = tmp_path / "a" / "b"
+  with outputs.staged(fresh) as stage:
+    (stage / "config.toml").write_text("x")
+  umask = os.umask(0)
+  os.umask(umask)
+  assert (fresh.stat().st_mode & 0o777) == 0o777 & ~umask
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "run"]
