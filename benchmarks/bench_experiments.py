@@ -110,7 +110,7 @@ def main():
         rows += [
             ("tune: steps x train frames", f"{metrics['steps']} x {n_train}", "", ""),
             ("tune: wall incl. compile (s)", f"{wall:.1f}", "", ""),
-            ("tune: first step, compiles (s)", f"{metrics['first_step_s']:.2f}", "", ""),
+            ("tune: first gradient, compiles (s)", f"{metrics['first_evaluation_s']:.2f}", "", ""),
             ("tune: s per gradient step", f"{metrics['s_per_step']:.4g}",
              f"forward {forward:.4g}", f"{metrics['s_per_step'] / forward:.2f}"),
             ("tune: train objective before -> after",

@@ -48,7 +48,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments import config as config_lib, pipeline, tune  # noqa: E402
+from experiments import config as config_lib, pipeline, progress, tune  # noqa: E402
 
 
 def main() -> None:
@@ -59,10 +59,8 @@ def main() -> None:
     jax.config.update("jax_enable_x64", True)
   dtype = jnp.dtype(config.experiment.dtype)
   ctx = pipeline.resolve(config)
-  demos = pipeline.demonstrations(ctx)
-  _, model, _, _ = pipeline.learn(config, demos, ctx.keys["init"])
-  times, batch, _, _, _ = tune.prepare(config, demos)
-  ev, _ = tune.cached_tuner(config, tuple(float(x) for x in times), 1)
+  st = tune.setup(ctx, progress.Progress(quiet=True))
+  model, batch, times, ev = st.model, st.train, st.times, st.evaluator
   cost = tune.PAPER_R * jnp.eye(6, dtype=dtype)
 
   available = jax.device_count()

@@ -135,7 +135,7 @@ def bench_tune(args) -> list[tuple]:
   return [
       ("tune: steps x training rollouts", f"{m['steps']} x {config.tune.n_train_frames}", "", ""),
       ("tune: wall time incl. demos, EM, compile, evaluation (s)", f"{wall:.1f}", "", ""),
-      ("tune: first step incl. compile (s)", f"{m['first_step_s']:.1f}", "", ""),
+      ("tune: first gradient incl. compile (s)", f"{m['first_evaluation_s']:.1f}", "", ""),
       ("tune: s per gradient step vs s per forward pass", f"{m['s_per_step']:.3f}",
        f"{fwd:.3f}", f"{m['s_per_step'] / fwd:.2f}"),
       ("tune: training objective after vs before", f"{m['train_objective_after']:.4g}",
@@ -144,7 +144,7 @@ def bench_tune(args) -> list[tuple]:
       ("tune: held-out objective, tuned R vs paper R = 0.01 I",
        f"{m['heldout_objective_tuned']:.4g}", f"{m['heldout_objective_paper_r']:.4g}",
        f"{m['heldout_objective_tuned'] / m['heldout_objective_paper_r']:.3f}"),
-      ("tune: skipped steps (non-finite gradient)", m["skipped_steps"], "", ""),
+      ("tune: rejected steps (objective up or more failures)", m["n_rejected"], "", ""),
   ]
 
 

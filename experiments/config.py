@@ -166,19 +166,35 @@ class SweepConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ObjectiveConfig:
+  placement_scale: float = opt(0.01, "placement error that scores 1 (term (e_place / scale)^2), m",
+                               lo=0.0, lo_open=True)
+  tracking_scale: float = opt(0.01, "RMS tracking error that scores 1, m", lo=0.0, lo_open=True)
+  force_scale: float = opt(5.0, "the partner's RMS active force that scores 1, N", lo=0.0,
+                           lo_open=True)
+  accel_scale: float = opt(5.0, "the robot's RMS command u (Eq. 16: xdd = u + f) that scores "
+                           "1, m/s^2", lo=0.0, lo_open=True)
+  failure_penalty: float = opt(100.0, "score of a rollout that went unstable or did not start "
+                               "where asked (100: a 10 cm placement error), unitless", lo=0.0)
+
+
+@dataclasses.dataclass(frozen=True)
 class TuneConfig:
   optimizer: str = opt("adam", "optax optimizer", choices=("adam", "sgd", "adamw", "lbfgs"))
   learning_rate: float = opt(0.05, "learning rate (on log R)", lo=0.0, lo_open=True)
   steps: int = opt(50, "gradient steps", lo=1)
   parameterization: str = opt("log_diag", "how R is tuned: log_diag | cholesky",
                               choices=("log_diag", "cholesky"))
-  w_placement: float = opt(1.0, "objective weight on the placement error, 1/m^2", lo=0.0)
-  w_human_effort: float = opt(1e-3, "objective weight on the human effort, 1/(N^2 s)", lo=0.0)
-  w_robot_effort: float = opt(1e-3, "objective weight on the robot effort, s^3/m^2", lo=0.0)
   n_train_frames: int = opt(64, "training start/target frame pairs", lo=1)
   n_heldout_frames: int = opt(256, "held-out frame pairs (reported against r = 0.01 I)", lo=1)
   checkpoint: bool = opt(True, "jax.checkpoint the rollout (memory for recompute)")
   n_devices: int = opt(0, "devices to shard over; 0 = all of the machine", lo=0)
+  grid_r: tuple[float, ...] = opt((0.001, 0.003, 0.01, 0.03, 0.1), "a small grid R = r I "
+                                  "evaluated beside the tuned R (its best point chosen on the "
+                                  "training frames); [] = none", lo=0.0, lo_open=True)
+  step_timeout: float = opt(1800.0, "watchdog: end the run with a message when one device "
+                            "call (a gradient step, compile included) takes longer, s; 0 = off",
+                            lo=0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,6 +208,7 @@ class Config:
   perturbation: PerturbationConfig = PerturbationConfig()
   record: RecordConfig = RecordConfig()
   sweep: SweepConfig = SweepConfig()
+  objective: ObjectiveConfig = ObjectiveConfig()
   tune: TuneConfig = TuneConfig()
 
 
@@ -210,8 +227,8 @@ class Kind:
 KINDS = {
     "quickstart": Kind("experiments.reproduce:run", _COMMON + ("perturbation",)),
     "paper": Kind("experiments.reproduce:run", _COMMON + ("perturbation",)),
-    "sweep": Kind("experiments.sweep:run", _COMMON + ("sweep",)),
-    "tune": Kind("experiments.tune:run", _COMMON + ("tune",), takes_context=False),
+    "sweep": Kind("experiments.sweep:run", _COMMON + ("sweep", "objective")),
+    "tune": Kind("experiments.tune:run", _COMMON + ("objective", "tune")),
 }
 
 

@@ -267,7 +267,7 @@ def sample_partners(config: Config, key: jax.Array, n: int, duration: float, dty
 
 @functools.partial(
     jax.tree_util.register_dataclass, data_fields=["env"],
-    meta_fields=["times", "mode", "feedforward", "weights", "cov_floor", "coupling",
+    meta_fields=["times", "mode", "feedforward", "scoring", "cov_floor", "coupling",
                  "force_gain_bound"])
 @dataclasses.dataclass(frozen=True)
 class Evaluator:
@@ -280,14 +280,14 @@ class Evaluator:
     env: the simulated robot. times: (T,) control times, s (a tuple, static).
     mode, feedforward, cov_floor, coupling, force_gain_bound: `tg.impedance_gains` settings
       (config.control).
-    weights: the objective's weights (`experiments.objective`).
+    scoring: the objective's settings (`experiments.objective`, config `[objective]`).
   """
 
   env: sims.Env
   times: tuple
   mode: str
   feedforward: bool
-  weights: objective.Weights
+  scoring: objective.Objective
   cov_floor: tuple | None = None
   coupling: str = "passive"
   force_gain_bound: float = 1.0
@@ -297,9 +297,10 @@ class Evaluator:
     """The Evaluator of a config at `times` (T,); pass the run's `env` (the default builds
     one, for callers without a Context)."""
     c = config.control
-    return cls(env=make_env(config) if env is None else env,
-               times=tuple(float(x) for x in times), mode=c.horizon,
-               feedforward=c.feedforward, weights=objective.weights_from_config(config),
+    env = make_env(config) if env is None else env
+    scoring = objective.from_config(config, len(times) * env.control_dt)
+    return cls(env=env, times=tuple(float(x) for x in times), mode=c.horizon,
+               feedforward=c.feedforward, scoring=scoring,
                cov_floor=tuple(c.cov_floor), coupling=c.coupling,
                force_gain_bound=float(c.force_gain_bound))
 
@@ -343,7 +344,7 @@ class Evaluator:
     res, ok = self.rollout(model, origins, rotations, cost, human, key, q0)
     m = res.metrics
     out = {name: getattr(m, name) for name in METRICS if name != "objective"}
-    out["objective"] = objective.per_rollout(m, self.weights)
+    out["objective"] = objective.per_rollout(m, self.scoring)
     out["finite"] = m.finite
     out["ik_ok"] = m.ik_ok
     out["riccati_ok"] = ok

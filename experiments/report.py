@@ -16,7 +16,7 @@ UNITS = {
     "tracking_error": "m", "robot_effort": "m^2/s^3", "human_effort": "N^2 s",
     "peak_force": "N", "saturation": "fraction of physics steps", "ik_error": "m + rad",
     "objective": "unitless", "wall_s": "s", "compile_s": "s", "sweep_s": "s",
-    "rollouts_per_s": "rollouts/s", "first_step_s": "s", "s_per_step": "s",
+    "rollouts_per_s": "rollouts/s", "first_evaluation_s": "s", "s_per_step": "s",
     "max_damping_dt": "unitless (physics_dt |eig K^V|)", "max_stiffness": "1/s^2",
     "max_force_gain": "unitless", "max_force_gain_sym": "unitless", "confidence": "fraction",
     "min_finite_fraction": "fraction", "log_likelihood": "nats per datapoint",

@@ -38,7 +38,7 @@ import numpy as np
 
 import tpgmm_jax as tg
 from experiments import data as data_lib
-from experiments import pipeline, sharding, stats
+from experiments import objective, pipeline, sharding, stats
 from experiments.config import Config
 from experiments.pipeline import METRICS, Evaluator
 
@@ -184,8 +184,9 @@ def table(grid: Grid, metrics: dict, bic: np.ndarray, confidence: float,
                n_riccati_failed=int(np.sum(~np.asarray(metrics["riccati_ok"][gi], bool))),
                ranked=bool(ok.sum() >= min_fraction * ok.size and ok.sum() > 0),
                bic=float(bic[grid.k_index[gi]]))
-    for name in METRICS:
-      mean, lo, hi, _ = stats.bootstrap_interval(metrics[name][gi], ok, confidence)
+    for name in METRICS:  # J over every rollout (a failed one scores the penalty)
+      use = np.ones_like(ok) if name == "objective" else ok
+      mean, lo, hi, _ = stats.bootstrap_interval(metrics[name][gi], use, confidence)
       row.update({f"{name}_mean": mean, f"{name}_ci_lo": lo, f"{name}_ci_hi": hi})
     rows.append(row)
   return rows
@@ -264,6 +265,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
       "rollouts_not_finite": int(np.sum(~out["finite"])),
       "riccati_failed_rollouts": int(np.sum(~out["riccati_ok"])),
       "compile_s": compile_s, "sweep_s": run_s, "rollouts_per_s": n_total / run_s,
+      "objective": {"definition": objective.describe(ev.scoring), **ev.scoring._asdict()},
       "confidence": sw.confidence, "ci_method": stats.METHOD,
       "min_finite_fraction": sw.min_finite_fraction,
       "n_ranked": len(ranked), "n_not_ranked": len(rows) - len(ranked),

@@ -1,23 +1,37 @@
 """The `tune` experiment: gradient descent on the cost weights R through the whole pipeline.
 
-The TP-GMM is learned once (EM, `model.n_components`). The cost weights
-`R = blockdiag(R^u, R^v)` are parameterized without constraints (`tune.parameterization`):
+  theta -> R -> impedance_gains (Eqs. 18-22) -> MJX rollouts -> J (`experiments.objective`)
+
+The TP-GMM is learned once (EM, `model.n_components`). `R = blockdiag(R^u, R^v)` is
+parameterized without constraints (`tune.parameterization`):
   "log_diag": theta (6,), `R = diag(exp(theta))`;
   "cholesky": theta (6, 6), `R = L L^T`, `L = tril(theta, -1) + diag(exp(diag(theta)))`
 (`tpgmm_jax.gains.r_from_log_diag` / `r_from_cholesky`), initialized at the config's
-`R = blockdiag(r diag(shape), ratio r diag(shape))`. An optax optimizer (`tune.optimizer`,
-`tune.learning_rate`, `tune.steps`) minimizes the mean over `tune.n_train_frames` training
-rollouts (randomized start/target frames, sampled partners) of the objective of
-`experiments.objective`:
-  `J = w_placement e_place^2 + w_human_effort E_human + w_robot_effort E_robot`,
-differentiating through GMR -> Riccati (implicit-function gradients) -> MJX rollouts
-(`jax.checkpoint`ed per control step when `tune.checkpoint`). Unstable rollouts are left out
-of the mean (and counted); a step whose gradient is not finite is skipped (and counted).
+`R = blockdiag(r diag(shape), ratio r diag(shape))`. The training objective is the mean of J
+over `tune.n_train_frames` rollouts with fixed frames, partners and noise, so it is a
+deterministic function of theta; a rollout that goes unstable scores `objective.
+failure_penalty` (it is never dropped from the mean). The gradient runs through GMR, the
+CARE (implicit-function adjoint) and the MJX rollouts (`jax.checkpoint`ed per control step
+when `tune.checkpoint`).
 
-Reported: the training objective per step, and on `tune.n_heldout_frames` held-out frames
-(never seen in training) the objective and metrics of the tuned R beside the paper's
-hand-set `R = 0.01 I` and the initial R. The rollouts of a step are sharded over
-`tune.n_devices` devices (0: all of the machine).
+Steps (a trust region on the optimizer's step): optax (`tune.optimizer`,
+`tune.learning_rate`) proposes `theta' = theta + s * update(grad)` with a trust factor s
+(initially 1). theta' is accepted when its objective is finite and not above theta's and no
+more of its rollouts fail; otherwise it is rejected, s is halved, and a new step is proposed
+from theta and the optimizer state there. After an accepted step s doubles, up to 1. Each
+step costs one value-and-gradient evaluation (the candidate's, whose gradient is the next
+step's). The run reports every rejection.
+
+Reported: the objective after each step (`objective_history[0]` is the initial R's), each
+term of J before and after, and, on `tune.n_heldout_frames` held-out frames (never seen in
+training), the objective with a bootstrap interval for the tuned R, the initial R, the
+paper's hand-set `R = 0.01 I` and a small grid `R = r I` (`tune.grid_r`; its best point is
+chosen on the training frames, as the tuned R is), all on the same frames, partners and
+noise.
+
+A watchdog ends a run whose device call does not return within `tune.step_timeout` s with a
+clear message (a CPU deadlock in jaxlib's batched triangular solves once hung a run; README,
+"Known issues").
 """
 
 import dataclasses
@@ -31,11 +45,8 @@ import numpy as np
 import optax
 
 import sims
-import tpgmm_jax as tg
 from tpgmm_jax.gains import r_from_cholesky, r_from_log_diag
-from experiments import data as data_lib
-from experiments import objective, pipeline, sharding
-from experiments.config import Config, ConfigError
+from experiments import objective, pipeline, sharding, stats, watchdog
 
 PAPER_R = 0.01  # the paper's hand-set R = 0.01 I (Section VI)
 
@@ -59,10 +70,10 @@ def params_from_diagonal(diag: np.ndarray, parameterization: str, dtype) -> jax.
 
 class Batch(NamedTuple):
   """B rollouts' inputs: origins (B, 2, 3) and rotations (B, 2, 3, 3) of the start/target
-  frames, partners (sims.HumanParams, B leading), noise keys (B,), initial joints (B, nv).
+  frames, partners (sims.HumanParams, B leading), noise keys (B, 2), initial joints (B, nv).
 
   The initial joints (IK to the reference's start, which does not depend on R) are solved
-  once before tuning (`with_initial_poses`), so no IK loop is differentiated.
+  once before tuning, so no IK loop is differentiated.
   """
 
   origins: jax.Array
@@ -74,21 +85,23 @@ class Batch(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class Tuner:
-  """The compiled pieces of a tuning run (static settings; `make_tuner` builds it).
+  """The compiled pieces of a tuning run (`make_tuner` builds them).
 
   Attributes:
-    step: jitted `(theta, opt_state, model, batch) -> (theta, opt_state, J, grad, n_finite,
-      ok)`: one optimizer step at theta; J and grad at theta (before the step); ok: the
-      gradient was finite and the step applied.
+    value_and_grad: jitted `(theta, model, batch) -> ((J (), metrics dict of (B,)), grad)`,
+      J the mean over the batch of the per-rollout objective.
+    propose: jitted `(theta, opt_state, grad, value, scale, model, batch) -> (theta',
+      opt_state')`: the optimizer's step from theta, scaled by `scale`.
     evaluate: jitted `(cost (6, 6), model, batch) -> metrics dict of (B,)` (forward only).
-    optimizer: the optax transformation.
     initial_poses: jitted `(model, batch) -> (B, nv)` initial joints (IK, forward only).
+    optimizer: the optax transformation.
   """
 
-  step: object
+  value_and_grad: object
+  propose: object
   evaluate: object
-  optimizer: object
   initial_poses: object
+  optimizer: object
 
 
 def _optimizer(name: str, learning_rate: float):
@@ -99,7 +112,8 @@ def _optimizer(name: str, learning_rate: float):
 def make_tuner(ev: pipeline.Evaluator, *, parameterization: str, optimizer: str,
                learning_rate: float, n_devices: int, chunk_size: int | None = None,
                fast_compile: bool = False) -> Tuner:
-  """Builds the jitted step and evaluation of a tuning run (see `Tuner`)."""
+  """Builds the jitted pieces of a tuning run (see `Tuner`); `chunk_size`: rollouts vmapped
+  at once per device (None: all; `benchmarks/bench_scaling.py` sets it)."""
   mesh = sharding.batch_mesh(n_devices)
   opt = _optimizer(optimizer, learning_rate)
 
@@ -114,122 +128,94 @@ def make_tuner(ev: pipeline.Evaluator, *, parameterization: str, optimizer: str,
 
   def loss(theta, model, batch):
     m = metrics(cost_from_params(theta, parameterization), model, batch)
-    value, n_finite = objective.finite_mean(m["objective"], m["finite"])
-    return value, n_finite
+    return jnp.mean(m["objective"]), m
 
   options = pipeline.compiler_options(fast_compile)
+  jit = functools.partial(jax.jit, compiler_options=options)
 
-  @functools.partial(jax.jit, compiler_options=options)
-  def step(theta, opt_state, model, batch):
-    (value, n_finite), grad = jax.value_and_grad(loss, has_aux=True)(theta, model, batch)
+  @jit
+  def value_and_grad(theta, model, batch):
+    return jax.value_and_grad(loss, has_aux=True)(theta, model, batch)
+
+  @jit
+  def propose(theta, opt_state, grad, value, scale, model, batch):
     if optimizer == "lbfgs":
       value_fn = lambda t: loss(t, model, batch)[0]  # noqa: E731
       updates, new_state = opt.update(grad, opt_state, theta, value=value, grad=grad,
                                       value_fn=value_fn)
     else:
       updates, new_state = opt.update(grad, opt_state, theta)
-    ok = jnp.all(jnp.isfinite(grad)) & jnp.isfinite(value)
-    keep = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
-    new_theta = keep(optax.apply_updates(theta, updates), theta)
-    new_state = jax.tree.map(keep, new_state, opt_state)
-    return new_theta, new_state, value, grad, n_finite, ok
+    return optax.apply_updates(theta, jax.tree.map(lambda u: scale * u, updates)), new_state
 
   def poses(model, batch):
     return jax.vmap(ev.initial_pose, in_axes=(None, 0, 0))(model, batch.origins,
                                                            batch.rotations)
 
-  return Tuner(step=step, evaluate=jax.jit(metrics, compiler_options=options), optimizer=opt,
-               initial_poses=jax.jit(poses, compiler_options=options))
+  return Tuner(value_and_grad=value_and_grad, propose=propose, evaluate=jit(metrics),
+               initial_poses=jit(poses), optimizer=opt)
 
 
-@functools.lru_cache(maxsize=4)
-def cached_tuner(config: Config, times: tuple, n_devices: int) -> tuple[pipeline.Evaluator, Tuner]:
-  """The Evaluator and Tuner of a config, memoized (repeated runs reuse the compiled step)."""
-  tu = config.tune
-  env = dataclasses.replace(pipeline.make_env(config), checkpoint=tu.checkpoint)
-  ev = pipeline.Evaluator.from_config(config, times, env)
-  tuner = make_tuner(ev, parameterization=tu.parameterization, optimizer=tu.optimizer,
-                     learning_rate=tu.learning_rate, n_devices=n_devices,
-                     chunk_size=getattr(tu, "chunk_size", None) or None,
-                     fast_compile=config.experiment.fast_compile)
-  return ev, tuner
+_TUNERS: dict = {}
 
 
-def prepare(config: Config, demos: data_lib.Demos):
-  """Control times and the training / held-out batches (frames, partners, noise keys)."""
-  dtype = jnp.dtype(config.experiment.dtype)
-  ro, tu = config.rollout, config.tune
-  times = pipeline.control_times(demos, ro.control_dt)
-  n = tu.n_train_frames + tu.n_heldout_frames
-  d_origins, d_rotations = demos.frame_poses()
-  origins, rotations = pipeline.new_frames(pipeline.keys(config.experiment.seed)["frames"],
-                                            d_origins, d_rotations, n, ro.frame_jitter,
-                                            ro.angle_jitter, sm=pipeline.make_env(config).sm)
-  origins, rotations = jnp.asarray(origins[1:], dtype), jnp.asarray(rotations[1:], dtype)
-  k_h, k_noise = jax.random.split(pipeline.keys(config.experiment.seed)["rollouts"])
-  humans = sims.sample_humans(k_h, n, float(times[-1]),
-                              optimal=1.0 if ro.human == "optimal" else 0.0, dtype=dtype)
-  keys = jax.random.split(k_noise, n)
-  split = lambda lo, hi: Batch(origins[lo:hi], rotations[lo:hi],  # noqa: E731
-                               jax.tree.map(lambda a: a[lo:hi], humans), keys[lo:hi])
-  return times, split(0, tu.n_train_frames), split(tu.n_train_frames, n), origins, rotations
-
-
-def _summary(m: dict) -> dict:
-  """Means over the finite rollouts of a metrics dict of (B,) arrays, and counts."""
-  ok = np.asarray(m["finite"], bool)
-  out = {"n_rollouts": int(ok.size), "n_not_finite": int(np.sum(~ok))}
-  for name in pipeline.METRICS:
-    v = np.asarray(m[name], np.float64)[ok]
-    out[name] = float(v.mean()) if v.size else float("nan")
-  return out
+def tuner_for(ctx: pipeline.Context, times) -> tuple[pipeline.Evaluator, Tuner]:
+  """The Evaluator (with `tune.checkpoint`) and the Tuner of a resolved config, memoized per
+  config and control times (a config's env is the same whichever Context built it), so
+  repeated runs of one config in a process reuse the compiled functions (tests share them)."""
+  config, tu = ctx.config, ctx.config.tune
+  key = (config, tuple(float(t) for t in times))
+  if key not in _TUNERS:
+    env = dataclasses.replace(ctx.env, checkpoint=tu.checkpoint)
+    ev = pipeline.Evaluator.from_config(config, times, env)
+    n_devices = pipeline.check_devices(tu.n_devices, "tune.n_devices")
+    _TUNERS[key] = ev, make_tuner(ev, parameterization=tu.parameterization,
+                                  optimizer=tu.optimizer, learning_rate=tu.learning_rate,
+                                  n_devices=n_devices,
+                                  fast_compile=config.experiment.fast_compile)
+  return _TUNERS[key]
 
 
 class Setup(NamedTuple):
   """Everything a tuning run computes before its first step (see `setup`)."""
 
-  demos: data_lib.Demos
-  model: tg.TPGMM
+  demos: object
+  model: object
   em_converged: bool
   times: np.ndarray
   train: Batch
-  both: Batch  # the training then the held-out rollouts, with initial joints
+  heldout: Batch
   n_devices: int
+  evaluator: pipeline.Evaluator
   tuner: Tuner
 
 
-def setup(config: Config, progress) -> Setup:
-  """Demonstrations, EM, frames, partners, initial joints and the compiled tuner."""
-  dtype = jnp.dtype(config.experiment.dtype)
-  tu = config.tune
-  try:
-    n_devices = len(sharding.devices(tu.n_devices))
-  except ValueError as e:
-    raise ConfigError(f"tune.n_devices: {e}") from None
-  ks = pipeline.keys(config.experiment.seed)
+def setup(ctx: pipeline.Context, progress) -> Setup:
+  """Demonstrations, EM, frames, partners, initial joints and the tuner."""
+  config, dtype, tu, ro = ctx.config, ctx.dtype, ctx.config.tune, ctx.config.rollout
+  n_devices = pipeline.check_devices(tu.n_devices, "tune.n_devices")
   with progress.stage("demonstrations"):
-    demos = data_lib.load_demos(config, ks["demos"])
-  if demos.spatial_dim != 3:
-    raise ConfigError(f"demos.path: tuning needs D = 10 ([t; x; xd; f] in 3-D), got D = "
-                      f"{demos.data.shape[-1]}")
-  with progress.stage("learning (EM)"):
-    _, model, info, _ = pipeline.learn(config, demos, ks["init"])
+    demos = pipeline.demonstrations(ctx)
+  with progress.stage("model (loaded)" if config.model.path else "learning (EM)"):
+    _, model, info, _ = pipeline.learn(config, demos, ctx.keys["init"])
     jax.block_until_ready(model)
-  times, train, heldout, origins, rotations = prepare(config, demos)
-  env = pipeline.make_env(config)
-  try:
-    sims.check_task(env.sm, pipeline.tasks(np.asarray(origins), np.asarray(rotations), dtype))
-  except ValueError as e:
-    raise ConfigError(f"rollout.frame_jitter: new frames out of the robot's reach ({e})") from None
-  _, tuner = cached_tuner(config, tuple(float(x) for x in times), n_devices)
-  with progress.stage("initial poses (IK)"):
-    both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), train, heldout)
+  times = pipeline.control_times(demos, ro.control_dt)
+  n = tu.n_train_frames + tu.n_heldout_frames
+  origins, rotations = pipeline.new_frames(ctx.keys["frames"], *demos.frame_poses(), n,
+                                           ro.frame_jitter, ro.angle_jitter, sm=ctx.env.sm)
+  origins, rotations = origins[1:], rotations[1:]  # randomized frames only
+  pipeline.check_reach(ctx.env, origins, rotations)
+  humans, keys = pipeline.sample_partners(config, ctx.keys["rollouts"], n,
+                                          float(times[-1]), dtype)
+  ev, tuner = tuner_for(ctx, times)
+  both = Batch(jnp.asarray(origins, dtype), jnp.asarray(rotations, dtype), humans, keys)
+  with progress.stage(f"initial poses (IK, {n} frames; compile and run)"):
     both = both._replace(q0=jax.block_until_ready(tuner.initial_poses(model, both)))
-  train = jax.tree.map(lambda a: a[:tu.n_train_frames], both)
-  return Setup(demos, model, bool(info.converged), times, train, both, n_devices, tuner)
+  part = lambda lo, hi: jax.tree.map(lambda a: a[lo:hi], both)  # noqa: E731
+  return Setup(demos, model, bool(info.converged), times, part(0, tu.n_train_frames),
+               part(tu.n_train_frames, n), n_devices, ev, tuner)
 
 
-def initial_params(config: Config) -> tuple[np.ndarray, jax.Array]:
+def initial_params(config) -> tuple[np.ndarray, jax.Array]:
   """The diagonal (6,) of the config's R and its parameters theta."""
   c = config.control
   diag0 = np.diag(pipeline.cost_matrix(c.r, c.ratio, c.shape))
@@ -237,50 +223,131 @@ def initial_params(config: Config) -> tuple[np.ndarray, jax.Array]:
                                      jnp.dtype(config.experiment.dtype))
 
 
-def run(config: Config, out_dir, recorder, progress) -> dict:
+def batch_report(m: dict, scoring: objective.Objective, confidence: float = 0.95) -> dict:
+  """A batch's objective (mean over every rollout, with a bootstrap interval), its terms
+  (means over the rollouts that count), the failure count, and the metrics' means."""
+  m = {k: np.asarray(v) for k, v in m.items()}
+  ok = np.asarray(objective.counts(m))
+  everyone = np.ones(ok.shape, bool)
+  mean, lo, hi, n = stats.bootstrap_interval(m["objective"], everyone, confidence)
+  terms = {k: float(np.mean(np.asarray(v, np.float64)[ok])) if ok.any() else float("nan")
+           for k, v in objective.terms(m, scoring).items()}
+  out = {"objective": mean, "objective_ci": [lo, hi], "n_rollouts": n,
+         "n_failed": int(np.sum(~ok)), "terms": terms}
+  for name in pipeline.METRICS[1:]:
+    v = np.asarray(m[name], np.float64)[ok]
+    out[name] = float(v.mean()) if v.size else float("nan")
+  return out
+
+
+class Step(NamedTuple):
+  """The host's view of one evaluated theta."""
+
+  theta: jax.Array
+  opt_state: object
+  value: float
+  grad: jax.Array
+  n_failed: int
+  metrics: dict
+
+
+def evaluate_at(tuner: Tuner, theta, opt_state, model, batch) -> Step:
+  """The objective, its gradient and the rollouts' metrics at theta (blocks until done)."""
+  (value, m), grad = tuner.value_and_grad(theta, model, batch)
+  value, grad, m = jax.block_until_ready((value, grad, m))
+  n_failed = int(np.sum(~np.asarray(objective.counts(m))))
+  return Step(theta, opt_state, float(value), grad, n_failed, m)
+
+
+def _acceptable(cand: Step, cur: Step) -> bool:
+  return (np.isfinite(cand.value) and bool(np.all(np.isfinite(np.asarray(cand.grad))))
+          and cand.value <= cur.value and cand.n_failed <= cur.n_failed)
+
+
+def optimize(tuner: Tuner, cur: Step, model, train: Batch, steps: int, *, guard, bar=None
+             ) -> dict:
+  """`steps` trust-region steps from the evaluated `cur` (module docstring); returns the
+  run's record: the first and last accepted Steps, objective and failure histories (steps +
+  1 entries, [0] = cur's), the rejected steps and the seconds per step."""
+  history, n_failed, seconds = [cur.value], [cur.n_failed], []
+  rejected, scale, first = [], 1.0, cur
+  for k in range(steps):
+    t0 = time.perf_counter()
+    theta_c, state_c = tuner.propose(cur.theta, cur.opt_state, cur.grad, cur.value,
+                                     jnp.asarray(scale, cur.theta.dtype), model, train)
+    cand = evaluate_at(tuner, theta_c, state_c, model, train)
+    guard.kick()
+    seconds.append(time.perf_counter() - t0)
+    if _acceptable(cand, cur):
+      cur, scale, note = cand, min(1.0, 2.0 * scale), ""
+    else:
+      rejected.append({"step": k + 1, "objective": cand.value, "n_failed": cand.n_failed,
+                       "scale": scale})
+      scale *= 0.5
+      note = f" (rejected: J {cand.value:.4g}, {cand.n_failed} failed; trust {scale:g})"
+    history.append(cur.value)
+    n_failed.append(cur.n_failed)
+    if bar is not None:
+      bar.update(1, info=f"J {cur.value:.4g}{note}")
+  return {"first": first, "last": cur, "history": history, "n_failed": n_failed,
+          "rejected": rejected, "seconds": seconds}
+
+
+def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   """Runs the tuning; returns the metrics (see the module docstring)."""
   del out_dir
-  dtype = jnp.dtype(config.experiment.dtype)
-  tu = config.tune
-  st = setup(config, progress)
-  model, train, both, tuner, n_devices = st.model, st.train, st.both, st.tuner, st.n_devices
-  n_train = tu.n_train_frames
-  diag0, theta = initial_params(config)
-  opt_state = tuner.optimizer.init(theta)
-  history, n_finite, skipped, seconds = [], [], 0, []
-  with progress.bar("tune", tu.steps) as bar:
-    for _ in range(tu.steps):
+  config, dtype, tu = ctx.config, ctx.dtype, ctx.config.tune
+  st = setup(ctx, progress)
+  scoring = st.evaluator.scoring
+  _, theta = initial_params(config)
+  with watchdog.Watchdog(tu.step_timeout, "tune") as guard:
+    with progress.stage("gradient at the initial R (compile and run)"):
       t0 = time.perf_counter()
-      theta, opt_state, value, _, nf, ok = jax.block_until_ready(
-          tuner.step(theta, opt_state, model, train))
-      seconds.append(time.perf_counter() - t0)
-      history.append(float(value))
-      n_finite.append(int(nf))
-      skipped += int(not bool(ok))
-      bar.update(1, info=f"J {float(value):.4g}")
-
-  cost_tuned = cost_from_params(theta, tu.parameterization)
-  candidates = {"tuned": cost_tuned, "initial": jnp.diag(jnp.asarray(diag0, dtype)),
-                "paper": PAPER_R * jnp.eye(6, dtype=dtype)}
-  report = {}
-  with progress.stage("evaluate (train + held-out)"):
-    for name, cost in candidates.items():
-      m = {k: np.asarray(v) for k, v in tuner.evaluate(cost, model, both).items()}
-      report[name] = {"train": _summary({k: v[:n_train] for k, v in m.items()}),
-                      "heldout": _summary({k: v[n_train:] for k, v in m.items()})}
+      first = evaluate_at(st.tuner, theta, st.tuner.optimizer.init(theta), st.model, st.train)
+      first_s = time.perf_counter() - t0
+      guard.kick()
+    with progress.bar("tune", tu.steps) as bar:
+      rec = optimize(st.tuner, first, st.model, st.train, tu.steps, guard=guard, bar=bar)
+    cost_tuned = cost_from_params(rec["last"].theta, tu.parameterization)
+    candidates = {"tuned": cost_tuned,
+                  "initial": cost_from_params(theta, tu.parameterization),
+                  "paper": PAPER_R * jnp.eye(6, dtype=dtype)}
+    candidates.update({f"grid_r={r:g}": r * jnp.eye(6, dtype=dtype) for r in tu.grid_r})
+    report = {}
+    with progress.bar("evaluate R (train + held-out)", len(candidates)) as bar:
+      for name, cost in candidates.items():
+        report[name] = {part: batch_report(st.tuner.evaluate(cost, st.model, b), scoring)
+                        for part, b in (("train", st.train), ("heldout", st.heldout))}
+        guard.kick()
+        bar.update(1, info=name)
+  grid = {k: v for k, v in report.items() if k.startswith("grid_")}
+  # The grid's best R is chosen on the training frames, as the tuned one is.
+  grid_best = min(grid, key=lambda k: grid[k]["train"]["objective"]) if grid else None
+  seconds = rec["seconds"]
   tuned_diag = np.diag(np.asarray(cost_tuned, np.float64))
+  n_heldout_failed = {k: v["heldout"]["n_failed"] for k, v in report.items()}
   metrics = {
       "n_components": config.model.n_components, "em_converged": st.em_converged,
-      "n_devices": n_devices, "steps": tu.steps, "optimizer": tu.optimizer,
+      "n_devices": st.n_devices, "steps": tu.steps, "optimizer": tu.optimizer,
       "parameterization": tu.parameterization,
-      "objective_history": history, "n_finite_history": n_finite, "skipped_steps": skipped,
-      "first_step_s": seconds[0],
-      "s_per_step": float(np.mean(seconds[1:])) if len(seconds) > 1 else seconds[0],
+      "objective": {"definition": objective.describe(scoring), **scoring._asdict()},
+      "objective_history": rec["history"], "n_failed_history": rec["n_failed"],
+      "rejected_steps": rec["rejected"], "n_rejected": len(rec["rejected"]),
+      "first_evaluation_s": first_s,
+      "s_per_step": float(np.mean(seconds)) if seconds else float("nan"),
       "train_objective_before": report["initial"]["train"]["objective"],
       "train_objective_after": report["tuned"]["train"]["objective"],
+      "train_terms_before": report["initial"]["train"]["terms"],
+      "train_terms_after": report["tuned"]["train"]["terms"],
       "heldout_objective_tuned": report["tuned"]["heldout"]["objective"],
       "heldout_objective_paper_r": report["paper"]["heldout"]["objective"],
       "heldout_objective_initial": report["initial"]["heldout"]["objective"],
+      "grid_best": grid_best,
+      "heldout_objective_grid_best": (report[grid_best]["heldout"]["objective"]
+                                      if grid_best else float("nan")),
+      "heldout_improvement_over_paper_r": 1.0 - (report["tuned"]["heldout"]["objective"]
+                                                 / report["paper"]["heldout"]["objective"]),
+      "heldout_failed": n_heldout_failed,
       "tuned_r_diagonal": tuned_diag.tolist(),
       "tuned_r": np.asarray(cost_tuned, np.float64).tolist(),
       "evaluation": report,
@@ -288,16 +355,20 @@ def run(config: Config, out_dir, recorder, progress) -> dict:
   if recorder.active:
     with progress.stage("logging"):
       recorder.demos(st.demos.data, *st.demos.frame_poses())
-      recorder.text("tune/summary", _markdown(metrics))
+      recorder.text("tune/summary", markdown(metrics))
   return metrics
 
 
-def _markdown(metrics: dict) -> str:
-  """The held-out comparison as a markdown table."""
-  rows = ["| R | held-out objective | placement error (m) | human effort | robot effort |",
-          "|---|---|---|---|---|"]
-  for name in ("tuned", "paper", "initial"):
+def markdown(metrics: dict) -> str:
+  """The held-out comparison as a markdown table (J unitless, errors in m)."""
+  rows = ["| R | held-out J (95 % CI) | failed | placement (m) | tracking (m) | "
+          "human effort (N² s) | robot effort (m²/s³) |", "|---|---|---|---|---|---|---|"]
+  names = ["tuned", "paper", "initial"] + ([metrics["grid_best"]] if metrics["grid_best"]
+                                            else [])
+  for name in names:
     h = metrics["evaluation"][name]["heldout"]
-    rows.append(f"| {name} | {h['objective']:.4g} | {h['placement_error']:.4g} | "
+    lo, hi = h["objective_ci"]
+    rows.append(f"| {name} | {h['objective']:.4g} ({lo:.4g}-{hi:.4g}) | {h['n_failed']} | "
+                f"{h['placement_error']:.4g} | {h['tracking_error']:.4g} | "
                 f"{h['human_effort']:.4g} | {h['robot_effort']:.4g} |")
   return "\n".join(rows)

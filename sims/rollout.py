@@ -137,6 +137,33 @@ class Carry(NamedTuple):
   rec: tuple
 
 
+def safe_norm(x: jax.Array) -> jax.Array:
+  """|x| (x: (..., n)) whose gradient is 0, not NaN, at x = 0 (the compensated wrist force
+  is exactly 0 before the grasp; `jnp.linalg.norm`'s gradient there is 0/0)."""
+  sq = jnp.sum(x * x, axis=-1)
+  pos = sq > 0
+  return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def _detach_if_dead(ok: jax.Array, carry: Carry, gains: ImpedanceGains):
+  """The carry's state and the gains, detached from the gradient once the lane is frozen.
+
+  A frozen lane keeps stepping its last good state, and its outputs are discarded
+  (`jnp.where(ok, new, old)`), so they receive a zero cotangent. But zero times the NaN or
+  infinite partials of a blown-up step is NaN; routing the inputs of a dead lane through
+  `stop_gradient` makes the select drop those partials exactly, so one unstable rollout
+  cannot poison the gradient of a batch (its own gradient is that of its last good step).
+  """
+  def detach(a):
+    if not jnp.issubdtype(jnp.result_type(a), jnp.floating):
+      return a
+    return jnp.where(ok, a, jax.lax.stop_gradient(a))
+  d = carry.d.replace(qpos=detach(carry.d.qpos), qvel=detach(carry.d.qvel))
+  carry = carry._replace(d=d, reading=jax.tree.map(detach, carry.reading),
+                         f_b=detach(carry.f_b), grip=jax.tree.map(detach, carry.grip))
+  return carry, jax.tree.map(detach, gains)
+
+
 def rollout(env: Env, gains: ImpedanceGains, task: tasks_lib.Task,
             human: human_lib.HumanParams, key: jax.Array, q0: jax.Array | None = None
             ) -> RolloutResult:
@@ -172,6 +199,7 @@ def rollout(env: Env, gains: ImpedanceGains, task: tasks_lib.Task,
   zeros3 = jnp.zeros(3, dtype)
 
   def physics_step(c: Carry, sub, g, t0, key_t):
+    c, g = _detach_if_dead(c.ok, c, g)
     t = t0 + sub * dt
     st = interaction.sense(env, human, t, c.d)
     ee = st.ee
@@ -193,7 +221,7 @@ def rollout(env: Env, gains: ImpedanceGains, task: tasks_lib.Task,
     sums = Sums(c.sums.robot_effort + live * jnp.sum(u * u) * dt,
                 c.sums.human_effort + live * jnp.sum(f_h * f_h) * dt,
                 c.sums.saturated_steps + live * trq.saturated.astype(dtype),
-                jnp.maximum(c.sums.peak_force, live * jnp.linalg.norm(f_meas)))
+                jnp.maximum(c.sums.peak_force, live * safe_norm(f_meas)))
     now = (ee.x, ee.xd, f_meas, c.reading.raw_force, st.d.qpos, trq.tau, u, f_h)
     rec = jax.tree.map(lambda r, n: jnp.where(sub == 0, n, r), c.rec, now)
     new = Carry(interaction.freeze(ok, out.d, c.d),

@@ -103,14 +103,18 @@ def test_csv_has_one_row_per_grid_point_with_finite_intervals():
       mean, lo, hi = (float(r[f"{m}_{s}"]) for s in ("mean", "ci_lo", "ci_hi"))
       assert all(math.isfinite(v) for v in (mean, lo, hi)), (m, r)
       assert 0 <= lo <= mean <= hi  # non-negative metrics: never a negative bound
-    # The objective is linear in the efforts and quadratic in the placement error, so its
-    # mean minus the effort terms is w_p mean(e^2) >= w_p mean(e)^2 (Jensen).
-    wp, wh, wr = (config.tune.w_placement, config.tune.w_human_effort,
-                  config.tune.w_robot_effort)
-    rest = (float(r["objective_mean"]) - wh * float(r["human_effort_mean"])
-            - wr * float(r["robot_effort_mean"]))
-    assert rest >= wp * float(r["placement_error_mean"]) ** 2 * (1 - 1e-4) - 1e-6 * abs(
-        float(r["objective_mean"]))
+    # J is linear in the efforts and quadratic in the errors; over the rollouts that count
+    # (all of them where none failed), its mean minus the effort terms is
+    # mean((e_p / s_p)^2) + mean((e_t / s_t)^2) >= the same of the means (Jensen).
+    if n_ok == 5:
+      o = metrics["objective"]
+      wh = 1 / (o["duration"] * o["force_scale"] ** 2)
+      wr = 1 / (o["duration"] * o["accel_scale"] ** 2)
+      rest = (float(r["objective_mean"]) - wh * float(r["human_effort_mean"])
+              - wr * float(r["robot_effort_mean"]))
+      jensen = ((float(r["placement_error_mean"]) / o["placement_scale"]) ** 2
+                + (float(r["tracking_error_mean"]) / o["tracking_scale"]) ** 2)
+      assert rest >= jensen * (1 - 1e-4) - 1e-6 * abs(float(r["objective_mean"]))
   # BIC per K, shared by the rows of that K.
   assert set(metrics["bic"]) == {"2", "3"}
   assert float(rows[0]["bic"]) == pytest.approx(metrics["bic"]["2"])

@@ -1,88 +1,184 @@
-"""The tune experiment at a tiny size: the objective decreases, the gradient is right.
+"""Gradient tuning: the pipeline gradient against finite differences, the trust region, the
+objective's penalty, the watchdog.
 
-float64, the 3-joint test arm, a short horizon and synthetic demonstrations (test_sweep's
-npz). One compiled gradient step serves the run, the finite-difference check (its value
-output) and the gradient (its gradient output).
-
-The run-based tests are `slow`: compiling the gradient through product -> GMR -> CARE
-(implicit adjoint) -> MJX rollouts took about 4 CPU-minutes on the 2-core machine, over this
-file's CI share. `python -m pytest -m slow tests/test_tune.py` runs them (all passed,
-12 min wall on a loaded 2-core machine).
+The gradient check runs the real pipeline on the WAM in float64 (theta -> R -> product ->
+GMR -> impedance_gains (CARE, implicit adjoint) -> MJX rollouts -> J), at a working operating
+point: stable rollouts carrying the object, plus one lane that a 2 kN push makes unstable, so
+the check also shows that a failed rollout (scored by the constant penalty) leaves the
+batch's gradient finite and right. One compiled value-and-gradient program serves the
+gradient and the finite differences (its value output).
 """
 
+import io
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import test_sweep  # the synthetic demonstrations (same session-wide npz)
+# A tiny WAM tuning problem: 2 demonstrations of a 6 s carry, K = 4, gains at 50 Hz.
+WAM_TINY = ("experiment.dtype=float64", "experiment.fast_compile=true", "demos.n_demos=2",
+            "demos.n_steps=60", "demos.duration=6.0", "model.n_components=4",
+            "model.max_iter=30", "rollout.control_dt=0.02", "tune.n_train_frames=2",
+            "tune.n_heldout_frames=1", "tune.n_devices=1", "tune.checkpoint=false",
+            "record.enabled=false")
 
-TINY = ("experiment.dtype=float64", "rollout.robot=arm3",
-        "rollout.physics_dt=0.01", "rollout.control_dt=0.05", "rollout.frame_jitter=0.01",
-        "rollout.angle_jitter=0.05", "model.max_iter=20", "model.n_components=3",
-        "control.r=0.5", "tune.steps=3", "tune.learning_rate=0.05", "tune.n_train_frames=2",
-        "tune.n_heldout_frames=2", "tune.n_devices=1", "record.enabled=false")
-
-
-def tiny_config(*extra):
-  from experiments import config as config_lib
-  sets = ("demos.source=npz", f"demos.path={test_sweep.demos_path()}") + TINY + tuple(extra)
-  return config_lib.load("tune", sets)[0]
+_CACHE: dict = {}
 
 
-@pytest.fixture(scope="module")
-def tuned():
-  from experiments import progress, record, tune
-  config = tiny_config()
-  metrics = tune.run(config, None, record.Tee([]), progress.Progress(quiet=True))
-  return config, metrics
+def wam_problem():
+  """(setup, theta0, train batch with a third, unstable lane), built once per session."""
+  if "wam" not in _CACHE:
+    from experiments import config as config_lib, pipeline, progress, tune
+    config = config_lib.load("tune", WAM_TINY)[0]
+    st = tune.setup(pipeline.resolve(config), progress.Progress(quiet=True))
+    _, theta = tune.initial_params(config)
+    # A third lane: the first frames again, with a 2 kN push mid-carry (the arm cannot hold
+    # it). Every lane gets one pulse slot; the first two push with 0 N.
+    batch = jax.tree.map(lambda a: jnp.concatenate([a, a[:1]]), st.train)
+    t_mid = 0.5 * float(st.times[-1])
+    n, dtype = batch.origins.shape[0], batch.origins.dtype
+    push = jnp.zeros((n, 1, 3), dtype).at[-1, 0, 0].set(2000.0)
+    batch = batch._replace(humans=batch.humans._replace(
+        pulse_start=jnp.full((n, 1), t_mid, dtype),
+        pulse_end=jnp.full((n, 1), t_mid + 0.3, dtype), pulse_force=push))
+    _CACHE["wam"] = (st, theta, batch)
+  return _CACHE["wam"]
 
 
-@pytest.mark.slow
-def test_tuning_decreases_the_training_objective(tuned):
-  _, m = tuned
-  h = m["objective_history"]
-  assert len(h) == 3 and all(math.isfinite(v) for v in h)
-  assert m["skipped_steps"] == 0 and m["n_finite_history"] == [2, 2, 2]
-  assert h[-1] < h[0]
-  # The forward evaluation of the tuned R agrees: lower than the initial R on the train set.
-  assert m["train_objective_after"] < m["train_objective_before"]
-  assert m["train_objective_before"] == pytest.approx(h[0], rel=1e-9)
-
-
-@pytest.mark.slow
-def test_heldout_report_against_the_paper_r(tuned):
-  _, m = tuned
-  ev = m["evaluation"]
-  for name in ("tuned", "paper", "initial"):
-    assert ev[name]["heldout"]["n_rollouts"] == 2
-    assert math.isfinite(ev[name]["heldout"]["objective"])
-  assert m["heldout_objective_paper_r"] == ev["paper"]["heldout"]["objective"]
-  assert len(m["tuned_r_diagonal"]) == 6 and min(m["tuned_r_diagonal"]) > 0
-
-
-@pytest.mark.slow
-def test_gradient_matches_central_differences(tuned):
-  from experiments import progress, tune
-  config, _ = tuned
-  st = tune.setup(config, progress.Progress(quiet=True))  # the run's compiled step (cached)
-  _, theta = tune.initial_params(config)
-  opt_state = st.tuner.optimizer.init(theta)
+def test_pipeline_gradient_matches_central_differences_on_the_wam():
+  st, theta, batch = wam_problem()
 
   def value_grad(t):
-    _, _, value, grad, _, _ = st.tuner.step(t, opt_state, st.model, st.train)
-    return float(value), np.asarray(grad)
+    (value, m), grad = st.tuner.value_and_grad(t, st.model, batch)
+    return float(value), np.asarray(grad), {k: np.asarray(v) for k, v in m.items()}
 
-  _, grad = value_grad(theta)
+  value, grad, m = value_grad(theta)
+  # The operating point works: the two carries are stable, placed within 3 cm (a 6 s carry
+  # learned from 2 demonstrations with K = 4) and rarely saturated ...
+  assert m["finite"].tolist() == [True, True, False]
+  assert np.all(m["placement_error"][:2] < 0.03) and np.all(m["saturation"][:2] < 0.03)
+  # ... and the failed lane scores the penalty, counted in the mean (never dropped).
+  penalty = st.evaluator.scoring.failure_penalty
+  assert m["objective"][2] == penalty
+  assert value == pytest.approx(np.mean(m["objective"]), rel=1e-12)
   assert np.all(np.isfinite(grad)) and np.max(np.abs(grad)) > 0
-  rng = np.random.default_rng(0)
-  for direction in (np.eye(6)[0], rng.normal(size=6)):
-    h = 1e-5
-    up, _ = value_grad(theta + h * direction)
-    dn, _ = value_grad(theta - h * direction)
+  # Central differences per parameter (theta = log diag R), h = 1e-4.
+  h = 1e-4
+  for i in range(theta.shape[0]):
+    e = np.zeros(theta.shape[0])
+    e[i] = h
+    up, _, _ = value_grad(theta + e)
+    dn, _, _ = value_grad(theta - e)
     fd = (up - dn) / (2 * h)
-    np.testing.assert_allclose(grad @ direction, fd, rtol=1e-4)
+    assert grad[i] == pytest.approx(fd, rel=2e-3, abs=1e-4 * np.max(np.abs(grad))), i
+
+
+# ------------------------------------------------------------------------------------------
+# The trust region, on a toy problem with the Tuner's interface (no simulation).
+
+
+def _toy_tuner(fail_beyond: float, learning_rate: float):
+  """A Tuner whose 'rollouts' are J = |theta - 1|^2, failing where theta[0] > fail_beyond."""
+  import optax
+  from experiments import tune
+
+  opt = optax.sgd(learning_rate)
+
+  @jax.jit
+  def value_and_grad(theta, model, batch):
+    def loss(t):
+      fail = t[0] > fail_beyond
+      j = jnp.where(fail, 100.0, jnp.sum((t - 1.0) ** 2))
+      ones = jnp.ones(2, bool)
+      return j, {"objective": jnp.full(2, j), "finite": ones & ~fail, "ik_ok": ones}
+    return jax.value_and_grad(loss, has_aux=True)(theta)
+
+  @jax.jit
+  def propose(theta, state, grad, value, scale, model, batch):
+    updates, state = opt.update(grad, state, theta)
+    return optax.apply_updates(theta, jax.tree.map(lambda u: scale * u, updates)), state
+
+  return tune.Tuner(value_and_grad=value_and_grad, propose=propose, evaluate=None,
+                    initial_poses=None, optimizer=opt)
+
+
+class _NoGuard:
+  def kick(self):
+    pass
+
+
+def test_trust_region_rejects_steps_that_fail_rollouts_and_recovers():
+  from experiments import tune
+  # SGD with lr 0.9 from 0 would step to 1.8 (> 1.2: the rollouts fail there).
+  tuner = _toy_tuner(fail_beyond=1.2, learning_rate=0.9)
+  theta = jnp.zeros(2)
+  first = tune.evaluate_at(tuner, theta, tuner.optimizer.init(theta), None, None)
+  rec = tune.optimize(tuner, first, None, None, 6, guard=_NoGuard())
+  h = rec["history"]
+  assert len(h) == 7 and h[0] == pytest.approx(2.0)
+  assert all(b <= a for a, b in zip(h, h[1:]))  # accepted values never rise
+  assert rec["rejected"] and rec["rejected"][0]["step"] == 1
+  assert rec["rejected"][0]["n_failed"] == 2
+  assert max(rec["n_failed"]) == 0  # no accepted point has a failed rollout
+  assert h[-1] < 0.05 * h[0]
+
+
+def test_objective_scores_failures_with_the_penalty_and_states_units():
+  import sims
+  from experiments import objective
+  obj = objective.Objective(placement_scale=0.01, tracking_scale=0.02, force_scale=5.0,
+                            accel_scale=5.0, duration=10.0, failure_penalty=100.0)
+  z = jnp.zeros(3)
+  m = sims.Metrics(placement_error=jnp.array([0.01, 0.02, jnp.nan]),
+                   reference_miss=z, release_tracking=z,
+                   tracking_error=jnp.array([0.02, 0.0, 0.0]),
+                   robot_effort=jnp.array([250.0, 0.0, 0.0]),
+                   human_effort=jnp.array([0.0, 500.0, 0.0]), peak_force=z, saturation=z,
+                   ik_error=z, ik_ok=jnp.array([True, True, True]),
+                   finite=jnp.array([True, True, False]))
+  j = np.asarray(objective.per_rollout(m, obj))
+  # 1 (placement = scale) + 1 (tracking = scale) + 1 (RMS u = 5 m/s^2); 4 + 2 (RMS f = 7.07 N).
+  np.testing.assert_allclose(j, [3.0, 6.0, 100.0], rtol=1e-6)
+  # The failed rollout's gradient is 0, not NaN, even where its own metrics are NaN.
+  g = jax.grad(lambda p: jnp.sum(objective.per_rollout(m._replace(placement_error=p), obj)))(
+      m.placement_error)
+  assert np.all(np.isfinite(np.asarray(g))) and float(g[2]) == 0.0
+  text = objective.describe(obj)
+  assert "0.01 m" in text and "5 N" in text and "5 m/s^2" in text and "100" in text
+
+
+def test_safe_norm_has_a_zero_gradient_at_zero():
+  from sims.rollout import safe_norm
+  assert np.isnan(np.asarray(jax.grad(jnp.linalg.norm)(jnp.zeros(3)))).all()  # the pitfall
+  g = jax.grad(lambda x: jnp.maximum(1.0, safe_norm(x)))(jnp.zeros(3))
+  assert np.all(np.asarray(g) == 0.0)
+  x = jnp.array([3.0, 4.0, 0.0])
+  assert float(safe_norm(x)) == 5.0
+  np.testing.assert_allclose(jax.grad(safe_norm)(x), x / 5.0)
+
+
+def test_watchdog_ends_a_stuck_run_with_a_message():
+  import threading
+  import time
+  from experiments import watchdog
+  stream, ended = io.StringIO(), threading.Event()
+  codes = []
+
+  def fake_exit(code):
+    codes.append(code)
+    ended.set()
+
+  with watchdog.Watchdog(0.2, "tune step 3", exit=fake_exit, stream=stream) as guard:
+    for _ in range(3):  # kicked in time: nothing happens
+      time.sleep(0.05)
+      guard.kick()
+    assert not ended.is_set()
+    assert ended.wait(5.0)  # then stuck: it fires
+  assert codes == [watchdog.EXIT_CODE]
+  msg = stream.getvalue()
+  assert "tune step 3" in msg and "tune.step_timeout" in msg and msg.count("\n") == 1
 
 
 def test_parameterizations_round_trip():
@@ -100,8 +196,26 @@ def test_parameterizations_round_trip():
 
 
 def test_too_many_devices_is_a_config_error():
-  from experiments import progress, record, tune
+  from experiments import config as config_lib, pipeline, progress, record, tune
   from experiments.config import ConfigError
+  config = config_lib.load("tune", WAM_TINY + ("tune.n_devices=64",))[0]
   with pytest.raises(ConfigError, match="tune.n_devices"):
-    tune.run(tiny_config("tune.n_devices=64"), None, record.Tee([]),
-             progress.Progress(quiet=True))
+    tune.run(pipeline.resolve(config), None, record.Tee([]), progress.Progress(quiet=True))
+
+
+@pytest.mark.slow
+def test_a_tiny_wam_tuning_run_lowers_the_objective_and_reports_it():
+  """The whole run (3 steps, held-out report): `python -m pytest -m slow tests/test_tune.py`."""
+  from experiments import config as config_lib, pipeline, progress, record, tune
+  config = config_lib.load("tune", WAM_TINY + ("tune.steps=3",))[0]
+  m = tune.run(pipeline.resolve(config), None, record.Tee([]), progress.Progress(quiet=True))
+  h = m["objective_history"]
+  assert len(h) == 4 and all(math.isfinite(v) for v in h)
+  assert all(b <= a for a, b in zip(h, h[1:])) and h[-1] < h[0]
+  assert m["train_objective_before"] == pytest.approx(h[0], rel=1e-9)
+  assert m["train_objective_after"] == pytest.approx(h[-1], rel=1e-9)
+  for name in ("tuned", "paper", "initial"):
+    ev = m["evaluation"][name]["heldout"]
+    assert ev["n_rollouts"] == 1 and math.isfinite(ev["objective"])
+  assert set(m["train_terms_before"]) == {"placement", "tracking", "partner_force",
+                                          "robot_command"}
