@@ -87,8 +87,10 @@ def new_frames(rng, origins, rotations, m, jitter, angle, sm):
 
 def _gains(model, origins, rotations, times, r, dt, floor, c):
   """Gains for frame sets (M, 2, 3), (M, 2, 3, 3) of one model, one after the other
-  (`lax.map`: jit(vmap) of this over 16 frame sets hung on the CPU, every thread idle, for a
-  model where each set alone took 0.08 s; jaxlib 0.10.2)."""
+  (`lax.map`). Vmapped over seeds and frame sets with the fast-compile options, this stage
+  once hung on the CPU (every thread idle; jaxlib 0.10.2) where each frame set alone took
+  0.08 s; a standalone jit(vmap) over the same 16 sets without those options did not. Not
+  isolated further; one frame set at a time costs little here."""
   def one(frames):
     a, b = task_frames(*frames)
     mean, cov = tg.gmr_trajectory(tg.product(model, a, b), times)
