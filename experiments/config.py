@@ -58,6 +58,30 @@ class DemosConfig:
   n_steps: int = opt(200, "T, samples recorded per demonstration (source = sim)", lo=5)
   duration: float = opt(10.0, "length of one demonstration, s (source = sim)", lo=0.0,
                         lo_open=True)
+  # The simulated teacher's sources of variability (`sims.demos.Variability`; README "The
+  # simulated teacher's sources of variability"). [] = the teacher's default rule.
+  approach_timing: tuple[float, ...] = opt((), "s, half-width of the jitter of when the "
+                                           "teacher's hand reaches the handle; [] = 2 % of "
+                                           "the duration (source = sim)", lo=0.0)
+  carry_timing: tuple[float, ...] = opt((), "s, half-width of the jitter of the carry's start "
+                                        "and end; [] = 2 % of the duration", lo=0.0)
+  release_timing: tuple[float, ...] = opt((), "s, half-width of the jitter of the retreat "
+                                          "after the release; [] = 2 % of the duration", lo=0.0)
+  approach_distance: float = opt(0.0, "m, half-width of where along its direction the reach "
+                                 "starts", lo=0.0)
+  approach_elevation: tuple[float, ...] = opt((), "rad, the approach direction above the "
+                                              "horizontal in frame S; [] = pi/4")
+  retreat_elevation: tuple[float, ...] = opt((), "rad, the retreat direction above the "
+                                             "horizontal in frame T; [] = atan(2)")
+  grasp_offset: float = opt(0.0, "m, std per axis of where the hand takes the handle", lo=0.0)
+  height: tuple[float, ...] = opt((), "m, [lo, hi] of the carry's peak height (uniform); "
+                                  "[] = 8-17 % of the reach", lo=0.0)
+  lateral: float = opt(0.0, "m, std of the carry's sideways excursion at mid-carry", lo=0.0)
+  partner_lag: tuple[float, ...] = opt((), "s, [lo, hi] of the partner's timing lag behind "
+                                       "the teacher; [] = -1 to 4 % of the duration")
+  partner_height: tuple[float, ...] = opt((), "m, std of the partner's peak-height error; "
+                                          "[] = 1 % of the reach", lo=0.0)
+  partner_lateral: float = opt(0.0, "m, std of the partner's sideways excursion", lo=0.0)
 
 
 @dataclasses.dataclass(frozen=True)
