@@ -443,3 +443,29 @@ def test_all_zero_covariance_is_rejected():
   with pytest.raises(ValueError, match="coupling"):
     gains.impedance_gains(np.zeros((3, 9)), np.tile(np.eye(9), (3, 1, 1)), r, dt=DT,
                           coupling="none")
+
+
+@pytest.mark.parametrize("dtype, tol", [(jnp.float64, 1e-9), (jnp.float32, 3e-5)])
+def test_infinite_path_solver_equals_per_step_reference(dtype, tol):
+  """The default "infinite" solver for one R (Newton warm-started along t, care_path) against
+  the paper's per-step solves (`care_solver="per_step"`) on a smooth trajectory with the
+  default passive coupling and a floor: every gain and feedforward agrees to `tol` relative
+  to its largest entry."""
+  rng = np.random.default_rng(12)
+  s = np.linspace(0.0, 1.0, T)[:, None, None]
+  c0, c1 = 1e-3 * _spd(rng, 9, 1e4), 1e-3 * _spd(rng, 9, 1e4)
+  cov = (1 - s) * c0 + s * c1 + 0.5 * np.sin(6 * s) ** 2 * 1e-3 * np.eye(9)
+  ref = np.cumsum(rng.normal(size=(T, 9)) * 0.01, axis=0)
+  args = [jnp.asarray(x, dtype) for x in (ref, cov, 0.01 * np.eye(6))]
+  fn = jax.jit(gains.impedance_gains, static_argnames=("care_solver",))
+  fast = fn(*args, dt=DT, cov_floor=(1e-4, 1e-3, 0.25))
+  slow = fn(*args, dt=DT, cov_floor=(1e-4, 1e-3, 0.25), care_solver="per_step")
+  assert bool(jnp.all(fast.converged)) and bool(jnp.all(slow.converged))
+  for name in ("stiffness", "damping", "force_gain", "human_gain", "feedforward", "riccati"):
+    got, want = (np.asarray(getattr(o, name), np.float64) for o in (fast, slow))
+    assert np.max(np.abs(got - want)) < tol * np.max(np.abs(want)), name
+  with pytest.raises(ValueError, match="care_solver"):
+    gains.impedance_gains(*args, dt=DT, care_solver="newton")
+  with pytest.raises(ValueError, match="per_step"):
+    gains.impedance_gains(args[0], args[1], jnp.broadcast_to(args[2], (T, 6, 6)), dt=DT,
+                          care_solver="path")

@@ -46,14 +46,21 @@ regresses x, xd and f separately; any inconsistency (`xdbar != xbar'`) also ente
 For a full (non-block-diagonal) R the robot's rows of `R^{-1} B^T S` are used; they equal
 `(R^u)^{-1} B1^T S` when `R = blockdiag(R^u, R^v)`.
 
-Modes:
-  "infinite": one CARE per step (as the paper), vmapped over T.
-  "finite": the discrete-time tracking recursion on the exact discretization (A_d, B_d) with
-    the cost sampled as `Q_t dt`, `R_t dt` (lqr.tracking_recursion); the gains are the
-    discrete-time optimal ones, `nu_t = -K_t e_t + k_t`, and `riccati` holds `S_t`.
-  "finite_ode": the continuous Riccati ODE integrated backwards with RK4 (lqr.riccati_ode);
-    raise `substeps` for stiff costs (large cond(Q)): RK4 needs `dt / substeps` below
-    ~2.5 / (2 max |eig(A - G S)|), else S blows up and `converged` goes False.
+Modes, one function each (`impedance_gains` validates, shapes the cost and dispatches):
+  "infinite" (`infinite_horizon_gains`): Eq. (21) at every step, as the paper. With one R
+    for the whole trajectory the CARE of step t is solved by Newton's method warm-started
+    from step t-1 (`care_path.solve_care_path`, one `lax.scan`; benchmarks/bench_gains.py
+    times it); `care_solver="per_step"` solves every step independently
+    (`care.solve_care_result`, vmapped over T), the reference the fast path is tested
+    against, and the only choice for a per-step R_t.
+  "finite" (`finite_horizon_gains`): the discrete-time tracking recursion on the exact
+    discretization (A_d, B_d) with the cost sampled as `Q_t dt`, `R_t dt`
+    (lqr.tracking_recursion); the gains are the discrete-time optimal ones,
+    `nu_t = -K_t e_t + k_t`, and `riccati` holds `S_t`.
+  "finite_ode" (`finite_ode_gains`): the continuous Riccati ODE integrated backwards with
+    RK4 (lqr.riccati_ode); raise `substeps` for stiff costs (large cond(Q)): RK4 needs
+    `dt / substeps` below ~2.5 / (2 max |eig(A - G S)|), else S blows up and `converged`
+    goes False.
   Both finite modes end with the infinite-horizon solution of the last step (the robot keeps
   holding the final reference after the trajectory, c held at its last value).
 
@@ -65,16 +72,20 @@ Example:
   (100, 3, 3)
 """
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tpgmm_jax import _validate, care, dare, lqr
+from tpgmm_jax import _validate, care, care_path, dare, lqr
+from tpgmm_jax.linalg import mm, spd_solve, sym
 from tpgmm_jax.system import discretize, force_augmented_system
 from tpgmm_jax.types import ImpedanceGains
 
 _MODES = ("infinite", "finite", "finite_ode")
 COUPLINGS = ("passive", "full")
+CARE_SOLVERS = ("auto", "path", "per_step")
 
 
 def default_cov_reg(dtype) -> float:
@@ -97,13 +108,12 @@ def precision_from_covariance(covariance, reg=None):
   Returns:
     Q: (n, n).
   """
-  cov = care.sym(jnp.asarray(covariance))
+  cov = sym(jnp.asarray(covariance))
   n = cov.shape[-1]
   reg = default_cov_reg(cov.dtype) if reg is None else reg
   eye = jnp.eye(n, dtype=cov.dtype)
   cov = cov + (reg * jnp.trace(cov) / n) * eye
-  chol = jax.scipy.linalg.cho_factor(cov, lower=True)
-  return care.sym(jax.scipy.linalg.cho_solve(chol, eye))
+  return sym(spd_solve(cov, eye))
 
 
 def floor_covariance(covariance, floor):
@@ -168,7 +178,7 @@ def bound_force_gain(force_gain, bound):
   `K^F <- K^F * bound / max(lambda_max(sym K^F), bound)`: unchanged where it already is
   within the bound (and then with the gradient of K^F alone).
   """
-  lam = jnp.linalg.eigvalsh(care.sym(force_gain))[..., -1]
+  lam = jnp.linalg.eigvalsh(sym(force_gain))[..., -1]
   scale = bound / jnp.maximum(lam, bound)
   return force_gain * scale[..., None, None]
 
@@ -190,7 +200,7 @@ def r_from_cholesky(params):
   _validate.check_ndim("params", params, (2,), "(m, m)")
   _validate.check_square("params", params)
   low = jnp.tril(params, -1) + jnp.diag(jnp.exp(jnp.diagonal(params)))
-  return care.mm(low, low.T)
+  return mm(low, low.T)
 
 
 def _check(reference, covariance, r, dt, mode):
@@ -220,11 +230,140 @@ def _check(reference, covariance, r, dt, mode):
   return t, d
 
 
+class RiccatiGains(NamedTuple):
+  """One mode's solution along the trajectory, `nu_t = -gain_t e_t + feedforward_t`.
+
+  Attributes:
+    riccati: (T, n, n) `S_t`.
+    gain: (T, 2d, n) the full gain (robot rows first, then the simulated human's).
+    feedforward: (T, 2d) the feedforward input.
+    converged: (T,) bool, the solver's flag per step.
+  """
+
+  riccati: jax.Array
+  gain: jax.Array
+  feedforward: jax.Array
+  converged: jax.Array
+
+
+def _feedforward_term(a, b, s, r, c):
+  """Eq. (22): `d = (A - G S)^{-T} S c` and the input `R^{-1} B^T d`, for one step."""
+  k = spd_solve(r, mm(b.T, s))
+  dvec = jnp.linalg.solve((a - mm(b, k)).T, mm(s, c[:, None]))
+  return k, spd_solve(r, mm(b.T, dvec))[:, 0]
+
+
+def infinite_horizon_gains(a, b, q, r, c, *, care_solver: str = "auto", max_iter: int = 40,
+                           refine: int = 1) -> RiccatiGains:
+  """The paper's controller: the infinite-horizon solution at every step, Eqs. (19)-(22).
+
+  Eq. (21) `A^T S_t + S_t A - S_t G_t S_t + Q_t = 0` per step, the gain
+  `K_t = R_t^{-1} B^T S_t` (Eqs. (19)-(20)) and the feedforward `R_t^{-1} B^T d_t`,
+  `d_t = (A - G_t S_t)^{-T} S_t c_t` (Eq. (22), derived in the module docstring).
+
+  Args:
+    a: (n, n), b: (n, 2d) the system of Eq. (16).
+    q: (T, n, n) SPD `Q_t` (Eq. (18)).
+    r: (2d, 2d) one SPD R for every step, or (T, 2d, 2d) per step.
+    c: (T, n) `c_t = A zetabar_t - zetabar'_t` (zeros: no feedforward).
+    care_solver: "path" (Newton warm-started along t, `care_path.solve_care_path`; needs one
+      R), "per_step" (independent solves, `care.solve_care_result`) or "auto" (path for one
+      R, per_step for a per-step R).
+    max_iter, refine: budgets of the full CARE solves (`care.solve_care_result`).
+
+  Returns:
+    RiccatiGains with T rows.
+  """
+  if care_solver not in CARE_SOLVERS:
+    raise ValueError(f"care_solver: expected one of {CARE_SOLVERS}, got {care_solver!r}")
+  one_r = np.ndim(r) == 2
+  if care_solver == "path" and not one_r:
+    raise ValueError("care_solver: 'path' needs one R for every step, got R of shape "
+                     f"{np.shape(r)}; use 'per_step'")
+  if one_r and care_solver != "per_step":
+    res = care_path.solve_care_path(a, b, q, r, max_iter=max_iter, refine=refine)
+    k, ff = jax.vmap(lambda s_, c_: _feedforward_term(a, b, s_, r, c_))(res.S, c)
+  else:
+    rs = jnp.broadcast_to(r, q.shape[:1] + np.shape(r)[-2:])
+    res = jax.vmap(lambda q_, r_: care.solve_care_result(
+        a, b, q_, r_, max_iter=max_iter, refine=refine))(q, rs)
+    k, ff = jax.vmap(lambda s_, r_, c_: _feedforward_term(a, b, s_, r_, c_))(res.S, rs, c)
+  return RiccatiGains(riccati=res.S, gain=k, feedforward=ff, converged=res.converged)
+
+
+def finite_ode_gains(a, b, q, r, c, dt, *, substeps: int = 4, max_iter: int = 40,
+                     refine: int = 1) -> RiccatiGains:
+  """Finite horizon in continuous time: the Riccati ODE backwards from Eq. (21) at t = T-1.
+
+  `-S' = A^T S + S A - S G S + Q_t` and `-d' = (A - G S)^T d - S c_t` (the time-varying
+  Eqs. (21)-(22), NOTATION.md "Finite horizon"), RK4 with `substeps` per interval
+  (`lqr.riccati_ode`), from the stationary solution of the last step; the gain and
+  feedforward of Eqs. (19)-(20).
+
+  Args:
+    a, b, q, c: as `infinite_horizon_gains`. r: (T, 2d, 2d) SPD `R_t`.
+    dt: time step between rows, s.
+    substeps: RK4 steps per interval.
+    max_iter, refine: budgets of the terminal CARE solve.
+
+  Returns:
+    RiccatiGains; `converged` is the terminal solve's flag and the finiteness of S_t.
+  """
+  s_end = care.solve_care_result(a, b, q[-1], r[-1], max_iter=max_iter, refine=refine)
+  k_end = spd_solve(r[-1], mm(b.T, s_end.S))
+  d_end = jnp.linalg.solve((a - mm(b, k_end)).T, mm(s_end.S, c[-1][:, None]))[:, 0]
+  sol = lqr.riccati_ode(a, b, q, r, c, dt, s_end.S, d_end, substeps=substeps)
+  ok = s_end.converged & jnp.all(jnp.isfinite(sol.S), axis=(-1, -2))
+  return RiccatiGains(riccati=sol.S, gain=sol.K, feedforward=sol.feedforward, converged=ok)
+
+
+def finite_horizon_gains(a, b, q, r, reference, c, dt, *, max_iter: int = 40) -> RiccatiGains:
+  """Finite horizon in discrete time: the tracking recursion on the sampled Eq. (16).
+
+  The cost of Eq. (17) over the trajectory, sampled as `Q_t dt`, `R_t dt` on the exact
+  discretization `(A_d, B_d)` (`system.discretize`), solved by the backward recursion of
+  `lqr.tracking_recursion` from the DARE of the last step (its stationary tail: the
+  reference continued with c held at its last value). Gains are the discrete-time optimal
+  `nu_t = -K_t e_t + k_t`.
+
+  Args:
+    a, b, q, c: as `infinite_horizon_gains`. r: (T, 2d, 2d) SPD `R_t`.
+    reference: (T, n) `zetabar_t` (zeros: no feedforward, with c zero too).
+    dt: sampling period, s.
+    max_iter: doubling budget of the terminal DARE.
+
+  Returns:
+    RiccatiGains; `converged` is the terminal solve's flag and the finiteness of S_t.
+  """
+  n = a.shape[-1]
+  dt = jnp.asarray(dt, a.dtype)
+  ad, bd = discretize(a, b, dt)
+  qd, rd = q * dt, r * dt
+  s_end = dare.solve_dare_result(ad, bd, qd[-1], rd[-1], max_iter=max_iter)
+  # The tail after T holds c (the continuous c_{T-1}) constant; sampled exactly it is
+  # c_d = int_0^dt expm(A s) ds c, and zetabar_T = A_d zetabar_{T-1} - c_d.
+  eye = jnp.eye(n, dtype=a.dtype)
+  c_end = mm(discretize(a, eye, dt)[1], c[-1][:, None])[:, 0]
+  ref_next = mm(ad, reference[-1][:, None])[:, 0] - c_end
+  ref_ext = jnp.concatenate([reference, ref_next[None]])
+  # Stationary tail: d = (A_d - B_d K)^T (d - S c_d).
+  acl = ad - mm(bd, dare._dare_gain(s_end.S, ad, bd, rd[-1]))
+  d_end = jnp.linalg.solve(eye - acl.T, -mm(acl.T, mm(s_end.S, c_end[:, None])))
+  sol = lqr.tracking_recursion(ad, bd, qd, rd, ref_ext, s_end.S, d_end[:, 0])
+  ok = s_end.converged & jnp.all(jnp.isfinite(sol.S), axis=(-1, -2))
+  return RiccatiGains(riccati=sol.S, gain=sol.K, feedforward=sol.feedforward, converged=ok)
+
+
 def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
                     reference_rate=None, feedforward: bool = True, cov_reg=None,
                     cov_floor=None, coupling: str = "passive", force_gain_bound: float = 1.0,
-                    substeps: int = 4, max_iter: int = 40, refine: int = 1) -> ImpedanceGains:
+                    substeps: int = 4, max_iter: int = 40, refine: int = 1,
+                    care_solver: str = "auto") -> ImpedanceGains:
   """The paper's controller for a whole trajectory, Eqs. (5), (18)-(22).
+
+  Validates, builds the cost (`Q_t = Sigmahat_t^{-1}` of Eq. (18) after the floor and the
+  coupling, `c_t` of Eq. (22)), calls the mode's function (`infinite_horizon_gains`,
+  `finite_horizon_gains`, `finite_ode_gains`) and splits its gain into ImpedanceGains.
 
   Args:
     reference: (T, n) desired state `zetabar_t = [xbar; xdbar; fbar]` (n = 3 d).
@@ -243,6 +382,8 @@ def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
     force_gain_bound: the bound on `lambda_max(sym K^F)` of "passive" coupling (> 0).
     substeps: RK4 substeps per interval ("finite_ode").
     max_iter, refine: Riccati solver budgets (care.solve_care_result).
+    care_solver: "infinite" mode's CARE solver, "auto" / "path" / "per_step" (see
+      `infinite_horizon_gains`).
 
   Returns:
     ImpedanceGains, every field with a leading T. `converged[t]` is the CARE flag of step t
@@ -253,17 +394,19 @@ def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
 
   Raises:
     ValueError: bad shapes, non-finite values, non-SPD R or covariance (or an all-zero
-      one), unknown mode or coupling.
+      one), unknown mode, coupling or care_solver.
   """
   t, d = _check(reference, covariance, r, dt, mode)
   if coupling not in COUPLINGS:
     raise ValueError(f"coupling: expected one of {COUPLINGS}, got {coupling!r}")
+  if care_solver not in CARE_SOLVERS:
+    raise ValueError(f"care_solver: expected one of {CARE_SOLVERS}, got {care_solver!r}")
   if not (np.ndim(force_gain_bound) == 0 and float(force_gain_bound) > 0):
     raise ValueError(f"force_gain_bound: expected a positive scalar, got {force_gain_bound!r}")
   dtype = jnp.result_type(reference, covariance, r)
   reference = jnp.asarray(reference, dtype)
   covariance = jnp.asarray(covariance, dtype)
-  rs = jnp.broadcast_to(care.sym(jnp.asarray(r, dtype)), (t, 2 * d, 2 * d))
+  r = sym(jnp.asarray(r, dtype))
   a, b = force_augmented_system(d, dtype)
   if cov_floor is not None:
     covariance = floor_covariance(covariance, cov_floor)
@@ -276,51 +419,29 @@ def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
   else:
     _validate.check_shape("reference_rate", reference_rate, (t, 3 * d), "(T, n)")
     rate = jnp.asarray(reference_rate, dtype)
-  c = care.mm(reference, a.T) - rate  # c = A zetabar - zetabar'
+  c = mm(reference, a.T) - rate  # c = A zetabar - zetabar'
   if not feedforward:
     c = jnp.zeros_like(c)
 
   if mode == "infinite":
-    res = jax.vmap(lambda q_, r_: care.solve_care_result(
-        a, b, q_, r_, max_iter=max_iter, refine=refine))(q, rs)
-    s, ok = res.S, res.converged
-    k_full = jax.vmap(lambda s_, r_: _rinv(r_, care.mm(b.T, s_)))(s, rs)
-    ac = a[None] - care.mm(b[None], k_full)
-    dvec = jax.vmap(lambda ac_, s_, c_: jnp.linalg.solve(ac_.T, care.mm(s_, c_[:, None])))(
-        ac, s, c)[..., 0]
-    ff = jax.vmap(lambda r_, d_: _rinv(r_, care.mm(b.T, d_[:, None])[:, 0]))(rs, dvec)
-  elif mode == "finite_ode":
-    s_end = care.solve_care_result(a, b, q[-1], rs[-1], max_iter=max_iter, refine=refine)
-    acl = a - care.mm(b, _rinv(rs[-1], care.mm(b.T, s_end.S)))
-    d_end = jnp.linalg.solve(acl.T, care.mm(s_end.S, c[-1][:, None]))[:, 0]
-    sol = lqr.riccati_ode(a, b, q, rs, c, dt, s_end.S, d_end, substeps=substeps)
-    s, k_full, ff = sol.S, sol.K, sol.feedforward
-    ok = s_end.converged & jnp.all(jnp.isfinite(s), axis=(-1, -2))
+    sol = infinite_horizon_gains(a, b, q, r, c, care_solver=care_solver, max_iter=max_iter,
+                                 refine=refine)
   else:
-    ad, bd = discretize(a, b, jnp.asarray(dt, dtype))
-    qd, rd = q * dt, rs * dt
-    s_end = dare.solve_dare_result(ad, bd, qd[-1], rd[-1], max_iter=max_iter)
-    # The tail after T holds c (the continuous c_{T-1}) constant; sampled exactly it is
-    # c_d = int_0^dt expm(A s) ds c, and zetabar_T = A_d zetabar_{T-1} - c_d.
-    eye = jnp.eye(3 * d, dtype=dtype)
-    c_end = care.mm(discretize(a, eye, jnp.asarray(dt, dtype))[1], c[-1][:, None])[:, 0]
-    ref_src = reference if feedforward else jnp.zeros_like(reference)
-    ref_next = care.mm(ad, ref_src[-1][:, None])[:, 0] - c_end
-    ref_ext = jnp.concatenate([ref_src, ref_next[None]])
-    # Stationary tail: d = (A_d - B_d K)^T (d - S c_d).
-    acl = ad - care.mm(bd, dare._dare_gain(s_end.S, ad, bd, rd[-1]))
-    d_end = jnp.linalg.solve(eye - acl.T, -care.mm(acl.T, care.mm(s_end.S, c_end[:, None])))
-    sol = lqr.tracking_recursion(ad, bd, qd, rd, ref_ext, s_end.S, d_end[:, 0])
-    s, k_full, ff = sol.S, sol.K, sol.feedforward
-    ok = s_end.converged & jnp.all(jnp.isfinite(s), axis=(-1, -2))
+    rs = jnp.broadcast_to(r, (t, 2 * d, 2 * d))
+    if mode == "finite_ode":
+      sol = finite_ode_gains(a, b, q, rs, c, dt, substeps=substeps, max_iter=max_iter,
+                             refine=refine)
+    else:
+      ref_src = reference if feedforward else jnp.zeros_like(reference)
+      sol = finite_horizon_gains(a, b, q, rs, ref_src, c, dt, max_iter=max_iter)
 
+  k_full, ff = sol.gain, sol.feedforward
   force_gain = k_full[:, :d, 2 * d:]
   if coupling == "passive":
     force_gain = bound_force_gain(force_gain, jnp.asarray(force_gain_bound, dtype))
   # A non-finite gain is a failed step, whatever the solver said (a NaN never goes unflagged).
   finite = (jnp.all(jnp.isfinite(k_full), axis=(-1, -2)) & jnp.all(jnp.isfinite(ff), axis=-1)
             & jnp.all(jnp.isfinite(force_gain), axis=(-1, -2)))
-  ok = ok & finite
   return ImpedanceGains(
       reference=reference,
       stiffness=k_full[:, :d, :d],
@@ -329,8 +450,8 @@ def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
       feedforward=ff[:, :d],
       human_gain=k_full[:, d:, :],
       human_feedforward=ff[:, d:],
-      riccati=s,
-      converged=ok)
+      riccati=sol.riccati,
+      converged=sol.converged & finite)
 
 
 def _check_psd(name, x):
@@ -345,8 +466,3 @@ def _check_psd(name, x):
   if eig_min < -1e-9 * scale:
     raise ValueError(f"{name}: expected positive semi-definite matrices, smallest "
                      f"eigenvalue {eig_min:.3g}")
-
-
-def _rinv(r, x):
-  """`R^{-1} x` by a Cholesky solve."""
-  return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(r, lower=True), x)

@@ -10,6 +10,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.linalg import solve_triangular
 
 from tpgmm_jax import _validate
@@ -77,8 +78,8 @@ def check_mixture(name: str, model, shape: tuple) -> None:
   for field in ("weights", "means", "covs"):
     _validate.check_finite(f"{name}.{field}", getattr(model, field))
   if _validate.is_concrete(model.weights):
-    w = jnp.asarray(model.weights)
-    if bool(jnp.any(w < 0)) or not bool(jnp.any(w > 0)):
+    w = np.asarray(model.weights)  # numpy: a concrete array closed over by a jit trace
+    if bool(np.any(w < 0)) or not bool(np.any(w > 0)):
       raise ValueError(
           f"{name}.weights: expected non-negative weights with at least one positive, got {w}")
   _validate.check_spd(f"{name}.covs", model.covs)

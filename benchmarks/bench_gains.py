@@ -1,0 +1,158 @@
+"""The gains stage per rollout: `impedance_gains` "infinite", per-step CARE vs warm-started path.
+
+A TP-GMM (K = 7, EM) fitted on N = 5 bell-shaped carrying demonstrations of 10 s (bench_em's
+generator, time scaled to 10 s), B new start/target frames (jittered), GMR at T control
+times over the 10 s (Eqs. (10)-(15)), then `jax.jit(jax.vmap(impedance_gains))` over the B
+trajectories with the shipped control settings (R = 0.01 I, passive coupling, the covariance
+floor), once with `care_solver="per_step"` (the paper's one independent CARE per step: the
+baseline) and once with the default path solver (Newton warm-started from the previous
+step, `tpgmm_jax.care_path`). Timed after compilation (median of repeats), per rollout.
+
+Accuracy of the gains: for every step of every rollout, the relative Frobenius error of the
+full gain `K_t = R^{-1} B^T S_t` (6 x 9: K^P, K^V, K^F and the human's rows) of the path
+solver against the per-step solver, max over B and T; and both against scipy's
+`solve_continuous_are` in float64 on the first rollout's T steps (same Q_t, computed in
+float64). "failed": steps whose `converged` flag is False.
+
+Usage:
+  python benchmarks/bench_gains.py                          # CPU: B = 16, 64
+  python benchmarks/bench_gains.py --batch 1024,4096        # GPU
+  python benchmarks/bench_gains.py --coupling full --no-floor   # the paper's Eq. (18) as is
+"""
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import tpgmm_jax as tg  # noqa: E402  (XLA flag for jaxlib 0.10, before jax starts)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.linalg as sl  # noqa: E402
+
+from bench_em import paper_sized_data  # noqa: E402
+from tpgmm_jax import care_path, gains  # noqa: E402
+
+DURATION = 10.0  # s, the paper's task
+FLOOR = (1e-4, 1e-3, 0.25)  # the shipped control.cov_floor
+
+
+def trajectories(batch: int, steps: int, dtype, seed: int = 0):
+  """(B, T, 9) GMR means, (B, T, 9, 9) covariances and dt from a fitted model, new frames."""
+  rng = np.random.default_rng(seed)
+  data, A, b = paper_sized_data(rng, n=5, t=200)
+  data = data.copy()
+  data[..., 0] *= DURATION
+  data[..., 4:7] /= DURATION  # velocities of the rescaled time
+  X = tg.to_frames(jnp.asarray(data, dtype), jnp.asarray(A, dtype), jnp.asarray(b, dtype))
+  model, _ = jax.jit(tg.fit, static_argnames="max_iter")(
+      X, tg.init_time_slices(X, 7, reg=1e-4), reg=1e-4, tol=1e-6, max_iter=100)
+  origins = np.asarray(b[0, :, 1:4])[None] + rng.uniform(-0.05, 0.05, (batch, 2, 3))
+  yaw = rng.uniform(-0.2, 0.2, (batch, 2))
+  rot = np.zeros((batch, 2, 3, 3))
+  rot[..., 0, 0] = rot[..., 1, 1] = np.cos(yaw)
+  rot[..., 0, 1], rot[..., 1, 0] = -np.sin(yaw), np.sin(yaw)
+  rot[..., 2, 2] = 1.0
+  rot = np.asarray(A[0, :, 1:4, 1:4])[None] @ rot
+  times = jnp.linspace(0.0, DURATION, steps, dtype=dtype)
+
+  def one(o, r):
+    a_new, b_new = tg.task_frames(o, r)
+    return tg.gmr_trajectory(tg.product(model, a_new, b_new), times)
+
+  mean, cov = jax.jit(jax.vmap(one))(jnp.asarray(origins, dtype), jnp.asarray(rot, dtype))
+  return mean, cov, DURATION / (steps - 1)
+
+
+def precisions(cov, floor, coupling, dtype):
+  """(..., T, 9, 9) `Q_t` as `impedance_gains` builds it (floor, coupling, Eq. (18))."""
+  if floor is not None:
+    cov = gains.floor_covariance(cov, floor)
+  if coupling == "passive":
+    cov = gains.decouple_force(cov)
+  prec = lambda c: gains.precision_from_covariance(c, gains.default_cov_reg(dtype))
+  return jax.vmap(prec)(cov.reshape((-1,) + cov.shape[-2:])).reshape(cov.shape)
+
+
+def full_gain(g):
+  """(..., T, 6, 9) `[[K^P, K^V, K^F], human_gain]`."""
+  robot = jnp.concatenate([g.stiffness, g.damping, g.force_gain], axis=-1)
+  return np.asarray(jnp.concatenate([robot, g.human_gain], axis=-2), np.float64)
+
+
+def rel_err(k, ref):
+  return float(np.max(np.linalg.norm(k - ref, axis=(-2, -1)) / np.linalg.norm(ref, axis=(-2, -1))))
+
+
+def median_time(fn, *args, repeats):
+  jax.block_until_ready(fn(*args))
+  times = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    times.append(time.perf_counter() - t0)
+  return out, float(np.median(times))
+
+
+def main():
+  p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  p.add_argument("--batch", default="16,64", help="comma-separated B (rollouts)")
+  p.add_argument("--steps", type=int, default=200, help="T control times over the 10 s")
+  p.add_argument("--dtypes", default="float32,float64")
+  p.add_argument("--coupling", default="passive", choices=gains.COUPLINGS)
+  p.add_argument("--no-floor", action="store_true", help="no covariance floor")
+  p.add_argument("--repeats", type=int, default=3)
+  args = p.parse_args()
+  jax.config.update("jax_enable_x64", True)
+  floor = None if args.no_floor else FLOOR
+  batches = [int(float(x)) for x in args.batch.split(",")]
+  dev = jax.devices()[0]
+  print(f"device: {dev.platform} ({dev.device_kind}); jax {jax.__version__}; T = {args.steps} "
+        f"control times over {DURATION:g} s; R = 0.01 I; coupling {args.coupling}; "
+        f"floor {floor}")
+  print()
+  print("| dtype | B | per-step CARE, ms/rollout | path, ms/rollout | speedup | "
+        "max rel err K path vs per-step | vs scipy f64: per-step / path | failed (per-step / "
+        "path) | Newton updates per step, mean / max |")
+  print("|---|---|---|---|---|---|---|---|---|")
+  for dtype_name in args.dtypes.split(","):
+    dtype = jnp.dtype(dtype_name)
+    r = 0.01 * jnp.eye(6, dtype=dtype)
+    for batch in batches:
+      mean, cov, dt = trajectories(batch, args.steps, dtype)
+      outs = {}
+      secs = {}
+      for solver in ("per_step", "path"):
+        fn = jax.jit(jax.vmap(lambda m, c, solver=solver: gains.impedance_gains(
+            m, c, r, dt=dt, cov_floor=floor, coupling=args.coupling, care_solver=solver)))
+        outs[solver], secs[solver] = median_time(fn, mean, cov, repeats=args.repeats)
+      k_ref, k_new = full_gain(outs["per_step"]), full_gain(outs["path"])
+      # scipy float64 on rollout 0, from Q_t as impedance_gains builds it (in float64)
+      q0 = np.asarray(precisions(jnp.asarray(cov[0], jnp.float64), floor, args.coupling,
+                                 dtype))
+      a, b = (np.asarray(x) for x in tg.force_augmented_system(3, jnp.float64))
+      r64 = 0.01 * np.eye(6)
+      k_sp = np.stack([np.linalg.solve(r64, b.T @ sl.solve_continuous_are(a, b, qt, r64))
+                       for qt in q0])
+      # the force gain of passive coupling is bounded after the solve: compare unbounded rows
+      cols = slice(0, 6) if args.coupling == "passive" else slice(None)
+      err_sp = [rel_err(k[0][..., cols], k_sp[..., cols]) for k in (k_ref, k_new)]
+      failed = [int(tg.count_failed(outs[s])) for s in ("per_step", "path")]
+      a_d, b_d = tg.force_augmented_system(3, dtype)
+      q_all = precisions(cov, floor, args.coupling, dtype)
+      iters = np.asarray(jax.jit(jax.vmap(lambda q: care_path.solve_care_path(
+          a_d, b_d, q, r).iterations))(q_all)[:, 1:])
+      ms = {s: 1e3 * secs[s] / batch for s in secs}
+      print(f"| {dtype_name} | {batch:,} | {ms['per_step']:.3f} | {ms['path']:.3f} | "
+            f"{ms['per_step'] / ms['path']:.1f}x | {rel_err(k_new, k_ref):.1e} | "
+            f"{err_sp[0]:.1e} / {err_sp[1]:.1e} | {failed[0]} / {failed[1]} | "
+            f"{iters.mean():.2f} / {iters.max()} |")
+
+
+if __name__ == "__main__":
+  main()

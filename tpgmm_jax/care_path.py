@@ -1,0 +1,270 @@
+"""Eq. (21) along a trajectory: one CARE per control step, each warm-started from the last.
+
+The paper's infinite-horizon controller solves `A^T S_t + S_t A - S_t G S_t + Q_t = 0`,
+`G = B R^{-1} B^T`, independently at every step t (`care.solve_care_result`, about 19 sign
+steps of an 18 x 18 Hamiltonian and a 9 x 9 Lyapunov matrix each). Along a GMR trajectory Q_t
+varies smoothly, so S_{t-1} is close to S_t, and Newton's method on Eq. (21) (Kleinman 1968)
+
+  `(A - G S_k)^T E + E (A - G S_k) = -F_t(S_k)`,  `S_{k+1} = S_k + E`,
+  `F_t(S) = A^T S + S A - S G S + Q_t`,
+
+started from it converges quadratically in one to three steps. With R constant in t, G is too,
+so `A - G S_{t-1}` is the previous step's closed loop, which is Hurwitz: the start is
+stabilizing, and from a stabilizing start Kleinman's iteration converges to the stabilizing
+solution monotonically (after its first step), however far Q_t is from Q_{t-1}. This module
+runs that as one `lax.scan` forward in t; the first step is a full `care` solve.
+
+Start of each step: the linear extrapolation `2 S_{t-1} - S_{t-2}` where it is closer to the
+solution than S_{t-1} (decided by the residual of Eq. (21) at both, one product each), else
+S_{t-1}. Stopping: a step stops once the update is small, `|E|_F / |S|_F <= newton_tol`
+(default 1e-8 in float64, 1e-5 in float32: the error left after it is about its square times
+the problem's conditioning), or once rounding stalls the quadratic decrease (an update below
+sqrt(newton_tol) no smaller than half the previous one); at most `max_newton` updates (a
+smooth GMR trajectory needs 2-4 in float64, 1-4 in float32; unrelated consecutive Q need
+10-16, Kleinman's iteration being slow far from the solution).
+
+The Lyapunov equation of each Newton step is solved by Smith's doubling
+(`solve_lyapunov_smith`): one 9 x 9 inverse and ~12 x 3 products, a quarter of the sign
+iteration's cost on the CPU.
+
+Checks (`converged`): Newton stopped by its tolerance (not by the cap), S_t finite, the
+relative residual below `rtol` and S_t positive
+definite (by a Cholesky factor of S scaled to a unit diagonal). With Q_t positive definite
+(`impedance_gains` always has one, `Q = Sigmahat^{-1}`), a positive definite S with
+`F(S) = 0` makes `A - G S` Hurwitz (Lyapunov: `(A - G S)^T S + S (A - G S) = -(Q + S G S)`),
+so that is the stabilizing-solution check. A failed step does not spread: the next step
+starts from the last step that passed.
+
+Gradients: `jax.custom_vjp`, per step by the implicit function theorem as in `care` (the
+warm start changes how S_t is found, not what it is): `Lambda_t` solves
+`A_c Lambda + Lambda A_c^T + Sbar_t = 0` and the cotangents are the vjp of `F_t` at Lambda_t.
+"""
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tpgmm_jax import care
+from tpgmm_jax.care import mm, sym
+
+
+class CarePathResult(NamedTuple):
+  """Eq. (21) solved at T steps.
+
+  Attributes:
+    S: (T, n, n) stabilizing solutions.
+    residual: (T,) relative residuals (as `care.CareResult.residual`).
+    converged: (T,) bool, see the module docstring.
+    iterations: (T,) int32 Newton updates per step (sign steps of the full solve at t = 0).
+  """
+
+  S: jax.Array
+  residual: jax.Array
+  converged: jax.Array
+  iterations: jax.Array
+
+
+def default_newton_tol(dtype) -> float:
+  """The Newton stopping threshold on `|E|_F / |S|_F`: 1e-8 (float64), 1e-5 (float32)."""
+  return 1e-8 if jnp.finfo(dtype).bits >= 64 else 1e-5
+
+
+def solve_lyapunov_smith(a, c, max_iter: int = 60):
+  """Solves `A^T X + X A + C = 0` for a Hurwitz A by Smith's doubling on its Cayley transform.
+
+  With `N = (A - p I)^{-1}` and `U = I + 2 p N` (eigenvalues `(lambda + p) / (lambda - p)`,
+  inside the unit circle exactly when A is Hurwitz), X solves the Stein equation
+  `X = U^T X U + 2 p N^T C N`, summed by doubling: `X <- X + U^T X U`, `U <- U U`, until
+  `|U|_1 <= eps` (Smith 1968). The shift p is the geometric mean of A's eigenvalue moduli,
+  `|det A|^{1/n}` (the sign function's determinant scaling). One inverse, then three matrix
+  products per doubling: far cheaper than a factorization per step of the sign iteration
+  (`care.solve_lyapunov`) where, as on the CPU and GPU, small products are cheap and small
+  factorizations are not.
+
+  Args:
+    a: (n, n) Hurwitz matrix.
+    c: (n, n) symmetric right-hand side.
+    max_iter: static budget of doubling steps (each doubles the horizon summed).
+
+  Returns:
+    X: (n, n) symmetric; stable: () bool, `|U|_1` reached sqrt(eps) (A is Hurwitz);
+    iterations: () int32 doubling steps.
+  """
+  n = a.shape[-1]
+  eye = jnp.eye(n, dtype=a.dtype)
+  _, logdet = jnp.linalg.slogdet(a)
+  p = jnp.exp(logdet / n)
+  nm = jnp.linalg.inv(a - p * eye)
+  u = eye + 2 * p * nm
+  x = sym(2 * p * mm(mm(nm.T, c), nm))
+  tol = float(jnp.finfo(a.dtype).eps)
+
+  def cond(state):
+    _, u, k = state
+    return (k < max_iter) & (care._norm1(u) > tol)
+
+  def body(state):
+    x, u, k = state
+    return sym(x + mm(mm(u.T, x), u)), mm(u, u), k + 1
+
+  x, u, k = jax.lax.while_loop(cond, body, (x, u, jnp.int32(0)))
+  return x, care._norm1(u) <= float(np.sqrt(tol)), k
+
+
+def _rel_residual(f, s, a, q, sgs):
+  scale = jnp.linalg.norm(q) + 2 * jnp.linalg.norm(mm(a.T, s)) + jnp.linalg.norm(sgs)
+  return jnp.linalg.norm(f) / jnp.maximum(scale, jnp.finfo(s.dtype).tiny)
+
+
+def _positive_definite(s):
+  dg = jnp.sqrt(jnp.abs(jnp.diagonal(s)))
+  scaled = s / (dg[:, None] * dg[None, :])
+  return jnp.all(jnp.isfinite(jnp.linalg.cholesky(scaled))) & jnp.all(jnp.diagonal(s) > 0)
+
+
+class _NewtonState(NamedTuple):
+  s: jax.Array  # (n, n) iterate
+  f: jax.Array  # (n, n) its residual F_t(s)
+  k: jax.Array  # () int32 updates done
+  delta: jax.Array  # () |E|_F / |S|_F of the last update
+  done: jax.Array  # () bool, stopped by the tolerance or by rounding
+  from_pred: jax.Array  # () bool, started from the extrapolation (restart allowed)
+
+
+class _StepCarry(NamedTuple):
+  s1: jax.Array  # (n, n) S of the last step that passed
+  s2: jax.Array  # (n, n) S of the one before (= s1 when there is none)
+
+
+def _solve_path(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine):
+  g = care._gain_matrix(b, sym(r))
+  stall_tol = float(np.sqrt(newton_tol))
+  first = care._solve(a, b, q[0], r, max_iter, refine, rtol)
+
+  def residual(s, q_t):
+    sgs = mm(mm(s, g), s)
+    sa = mm(s, a)
+    return sa.T + sa - sgs + q_t, sgs
+
+  def newton(s, f):
+    e, _, _ = solve_lyapunov_smith(a - mm(g, s), f)
+    return sym(s + e)
+
+  def step(carry: _StepCarry, q_t):
+    pred = 2 * carry.s1 - carry.s2
+    f1, _ = residual(carry.s1, q_t)
+    fp, _ = residual(pred, q_t)
+    use_pred = jnp.linalg.norm(fp) < jnp.linalg.norm(f1)
+    s0 = jnp.where(use_pred, pred, carry.s1)
+    f0 = jnp.where(use_pred, fp, f1)
+
+    def cond(st):
+      return (st.k < max_newton) & ~st.done
+
+    def body(st: _NewtonState):
+      s_new = newton(st.s, st.f)
+      delta = jnp.linalg.norm(s_new - st.s) / jnp.linalg.norm(s_new)
+      f_new, _ = residual(s_new, q_t)
+      # Done at the tolerance, or where rounding stops the quadratic decrease (a small
+      # update no smaller than half the last one). A non-finite update from the
+      # extrapolated start (not stabilizing: Smith's sum diverges) restarts once from
+      # S_{t-1}, which is stabilizing.
+      stalled = (delta < stall_tol) & (delta > 0.5 * st.delta)
+      restart = ~jnp.isfinite(delta) & st.from_pred
+      done = (~(delta > newton_tol) | stalled) & ~restart
+      return _NewtonState(s=jnp.where(restart, carry.s1, s_new),
+                          f=jnp.where(restart, f1, f_new), k=st.k + 1,
+                          delta=jnp.where(restart, jnp.inf, delta), done=done,
+                          from_pred=st.from_pred & ~restart)
+
+    inf = jnp.asarray(jnp.inf, a.dtype)
+    st = jax.lax.while_loop(cond, body, _NewtonState(s0, f0, jnp.int32(0), inf,
+                                                     jnp.asarray(False), use_pred))
+    s, f, k = st.s, st.f, st.k
+    _, sgs = residual(s, q_t)
+    res = _rel_residual(f, s, a, q_t, sgs)
+    ok = (st.done & jnp.all(jnp.isfinite(s)) & (res < rtol) & _positive_definite(s))
+    nxt = _StepCarry(s1=jnp.where(ok, s, carry.s1), s2=jnp.where(ok, carry.s1, carry.s2))
+    return nxt, (s, res, ok, k)
+
+  s0 = first.S
+  start = _StepCarry(s1=s0, s2=s0)
+  _, (s, res, ok, k) = jax.lax.scan(step, start, q[1:])
+  return CarePathResult(
+      S=jnp.concatenate([s0[None], s], axis=0),
+      residual=jnp.concatenate([first.residual[None], res]),
+      converged=jnp.concatenate([first.converged[None], ok]),
+      iterations=jnp.concatenate([first.iterations[None], k]))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6, 7, 8))
+def _care_path(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine):
+  return _solve_path(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine)
+
+
+def _care_path_fwd(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine):
+  out = _solve_path(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine)
+  return out, (out.S, a, b, q, r)
+
+
+def _care_path_bwd(max_newton, newton_tol, rtol, max_iter, refine, res, cot):
+  s, a, b, q, r = res
+  g = care._gain_matrix(b, sym(r))
+  ac = a[None] - mm(g[None], s)
+  lam = jax.vmap(lambda ac_t, sbar_t: solve_lyapunov_smith(ac_t.T, sym(sbar_t))[0])(ac, cot.S)
+
+  def residuals(a_, b_, q_, r_):
+    return jax.vmap(lambda s_t, q_t: care.care_residual(s_t, a_, b_, q_t, r_))(s, q_)
+
+  _, vjp = jax.vjp(residuals, a, b, q, r)
+  return vjp(sym(lam))
+
+
+_care_path.defvjp(_care_path_fwd, _care_path_bwd)
+
+
+def solve_care_path(a, b, q, r, *, max_newton: int = 24, newton_tol: float | None = None,
+                    rtol: float | None = None, max_iter: int = 40,
+                    refine: int = 1) -> CarePathResult:
+  """Solves Eq. (21) at every step of a trajectory, warm-starting Newton from the last step.
+
+  Args:
+    a: (n, n) system matrix.
+    b: (n, m) input matrix.
+    q: (T, n, n) symmetric positive definite state weights `Q_t` (Eq. (18)).
+    r: (m, m) SPD input weight, the same at every step.
+    max_newton: static cap on Newton updates per step (t >= 1).
+    newton_tol: stop a step once `|E|_F / |S|_F` is below it; default
+      `default_newton_tol(dtype)`.
+    rtol: relative-residual tolerance of `converged`; default `care.default_rtol(dtype)`.
+    max_iter, refine: budgets of the full solve at t = 0 (`care.solve_care_result`).
+
+  Returns:
+    CarePathResult (S (T, n, n), residual (T,), converged (T,), iterations (T,)).
+
+  Raises:
+    ValueError: bad shapes, non-finite (concrete) values, asymmetric Q, non-SPD R, bad
+      budgets.
+
+  Example:
+    >>> a, b = force_augmented_system(3)
+    >>> q = jnp.tile(1e2 * jnp.eye(9), (200, 1, 1))
+    >>> solve_care_path(a, b, q, 0.01 * jnp.eye(6)).S.shape
+    (200, 9, 9)
+  """
+  if np.ndim(q) != 3:
+    raise ValueError(f"q: expected shape (T, n, n), got {np.shape(q)}")
+  a, b, q0, r = care.check_riccati_inputs(a, b, q[0], r)
+  care.check_riccati_inputs(a, b, q[-1], r)
+  q = jnp.asarray(q, a.dtype)
+  for name, v in (("max_newton", max_newton), ("max_iter", max_iter)):
+    if not isinstance(v, int) or v < 1:
+      raise ValueError(f"{name}: expected a positive int, got {v!r}")
+  if not isinstance(refine, int) or refine < 0:
+    raise ValueError(f"refine: expected a non-negative int, got {refine!r}")
+  newton_tol = default_newton_tol(a.dtype) if newton_tol is None else float(newton_tol)
+  rtol = care.default_rtol(a.dtype) if rtol is None else float(rtol)
+  return _care_path(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine)
