@@ -157,6 +157,10 @@ class PerturbationConfig:
   time: float = opt(0.5, "centre of the pulse, as a fraction of the duration", lo=0.0, hi=1.0)
   magnitude: float = opt(10.0, "peak force of the pulse, N", lo=0.0)
   width: float = opt(0.3, "length of the pulse, s", lo=0.0, lo_open=True)
+  n_frames: int = opt(0, "new frame sets also pushed along each axis (with their own partner "
+                      "and noise), so that the Fig. 7 claim is measured over 1 + n_frames "
+                      "reproductions (metrics paper_claims); at most rollout.n_rollouts; 0: "
+                      "the nominal frames only", lo=0)
 
 
 @dataclasses.dataclass(frozen=True)

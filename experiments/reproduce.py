@@ -122,9 +122,10 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   checks.update(paper_checks.perturbation_checks(sim.deviations))
   metrics["paper_checks"] = checks
   # The same claims over every reproduction of the run (Fig. 6: the nominal and the B new
-  # frame sets; Fig. 7: the pushed nominal runs), with intervals (`paper_checks.claims`).
+  # frame sets; Fig. 7: the nominal and `perturbation.n_frames` new frame sets, pushed), with
+  # intervals (`paper_checks.claims`).
   metrics["paper_claims"] = paper_checks.claims(times, np.asarray(gains.stiffness),
-                                                sim.deviations)
+                                                sim.push_deviations or sim.deviations)
 
   if recorder.active:
     with progress.stage("logging"):

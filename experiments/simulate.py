@@ -3,7 +3,9 @@
 One compiled, vmapped program runs, for the same learned model:
   - B rollouts for the randomized new frames (Fig. 5), with sampled partners;
   - the nominal frames without perturbation, and once per `perturbation.axes`, pushed by a
-    pulse along that axis at `perturbation.time` (Fig. 7).
+    pulse along that axis at `perturbation.time` (Fig. 7);
+  - the first `perturbation.n_frames` new frame sets pushed the same way, each with its own
+    partner and noise key, for the Fig. 7 claim over reproductions (`push_deviations`).
 Every lane has the same pytree shapes (one pulse slot, zero force where unperturbed).
 The rollouts run as one `sims.rollout_batch` (its input checks included). Robot link poses
 for the recording are recomputed from the simulated joint angles by `sims.links` (MuJoCo C).
@@ -36,6 +38,8 @@ class SimResult:
     push_positions: pushed axis -> (T, 3) the pushed run's path.
     joints: (S, T, nv) joint angles of the logged sample of new-frame rollouts.
     humans: the partners of the B new-frame rollouts (`sims.HumanParams`, B leading).
+    push_deviations: pushed axis -> (1 + n, T, 3): the nominal run's deviation, then those of
+      the n pushed new frame sets from their unpushed runs (`perturbation.n_frames`), m.
   """
 
   times: np.ndarray
@@ -49,6 +53,7 @@ class SimResult:
   push_positions: dict
   joints: np.ndarray
   humans: object = None
+  push_deviations: dict | None = None
 
 def humans(config: Config, key: jax.Array, n_new: int, duration: float, dtype, heights=None,
            reach: float = 1.0):
@@ -100,13 +105,20 @@ def run(config: Config, env: sims.Env, origins, rotations, times, gains, key) ->
   heights = sims.human.reference_height(np.asarray(gains.reference), origins[:, 0],
                                        origins[:, 1])
   human, axes = humans(config, key, n_new, duration, dtype, heights, env.sm.reach)
-  # Lanes: the B new frames, then the nominal frames once per nominal partner.
-  lane = np.concatenate([np.arange(1, n_new + 1), np.zeros(1 + len(axes), int)])
+  # Lanes: the B new frames, then the nominal frames once per nominal partner, then the
+  # first n_push new frames once per pushed axis (their own partner, pulse added, and key).
+  n_base = n_new + 1 + len(axes)
+  n_push = min(config.perturbation.n_frames, n_new) if axes else 0
+  human = jax.tree.map(lambda *xs: jnp.concatenate(xs), human,
+                       *[_pushed(config, human, n_push, a, duration, dtype) for a in axes])
+  lane = np.concatenate([np.arange(1, n_new + 1), np.zeros(1 + len(axes), int)]
+                        + [np.arange(1, n_push + 1)] * len(axes))
   f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
   o, r = origins[lane], rotations[lane]
   task = sims.Task(f(o[:, 0]), f(r[:, 0]), f(o[:, 1]), f(r[:, 1]))
   g = jax.tree.map(lambda a: a[lane], gains)._replace(riccati=None, converged=None)
-  keys = jax.random.split(jax.random.fold_in(key, 1), len(lane))
+  keys = jax.random.split(jax.random.fold_in(key, 1), n_base)
+  keys = jnp.concatenate([keys] + [keys[:n_push]] * len(axes))
   options = dict(experiments.FAST_COMPILE_OPTIONS) if config.experiment.fast_compile else None
   try:  # the frames were checked (pipeline.check_reach); this is any other input problem
     res = sims.rollout_batch(env, g, task, human, keys, compiler_options=options,
@@ -125,12 +137,29 @@ def run(config: Config, env: sims.Env, origins, rotations, times, gains, key) ->
     pushed = jax.tree.map(lambda arr: arr[lane_i], traj)
     dev[a], force[a], pos[a] = pushed.x - nominal.x, pushed.f_human, pushed.x
     pulse[a] = pulse_profile(jax.tree.map(lambda v: np.asarray(v)[lane_i], human), t)
+  push_dev = {}
+  for i, a in enumerate(axes):
+    first = n_base + i * n_push
+    frames = traj.x[first:first + n_push] - traj.x[:n_push]
+    push_dev[a] = np.concatenate([dev[a][None], frames])
   n_sample = min(config.record.n_sample, n_new)
   return SimResult(times=t, positions=traj.x[:n_new], metrics=metrics,
                    per_step={"tracking_error": track[:n_new]}, nominal=nominal,
                    deviations=dev, pulses=pulse, push_forces=force, push_positions=pos,
                    joints=traj.q[:n_sample],
-                   humans=jax.tree.map(lambda a: np.asarray(a)[:n_new], human))
+                   humans=jax.tree.map(lambda a: np.asarray(a)[:n_new], human),
+                   push_deviations=push_dev)
+
+
+def _pushed(config: Config, human, n: int, axis: int, duration: float, dtype):
+  """The first n sampled partners of `human` with the perturbation pulse along `axis` added."""
+  pt = config.perturbation
+  centre, half = pt.time * duration, 0.5 * pt.width
+  force = jnp.asarray([pt.magnitude if j == axis - 1 else 0.0 for j in range(3)], dtype)
+  h = jax.tree.map(lambda v: v[:n], human)
+  return h._replace(pulse_start=jnp.full((n, 1), centre - half, dtype),
+                    pulse_end=jnp.full((n, 1), centre + half, dtype),
+                    pulse_force=jnp.broadcast_to(force, (n, 1, 3)))
 
 
 def log(config: Config, recorder, sim: SimResult) -> None:
