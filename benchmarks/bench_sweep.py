@@ -115,8 +115,7 @@ def bench_tune(args) -> list[tuple]:
   config, _ = config_lib.load("tune", sets)
   if config.experiment.dtype == "float64":
     jax.config.update("jax_enable_x64", True)
-  # the resolved Context where tune takes one (config.KINDS), else the Config
-  ctx = pipeline.resolve(config) if config_lib.KINDS["tune"].takes_context else config
+  ctx = pipeline.resolve(config)
   t0 = time.perf_counter()
   m = tune.run(ctx, tempfile.mkdtemp(prefix="bench-tune-"), *_quiet())
   wall = time.perf_counter() - t0

@@ -146,8 +146,7 @@ def run(config_or_path, overrides=(), out=None, *, figures: bool = False, spawn:
     start = time.perf_counter()
     runner = resolve_runner(config.experiment.kind)
     with progress.stage("environment (model, MJX)"):
-      ctx = (pipeline.resolve(config) if config_lib.KINDS[config.experiment.kind].takes_context
-             else config)
+      ctx = pipeline.resolve(config)
     metrics = runner(ctx, stage, recorder, progress)
     with progress.stage("write outputs"):
       try:

@@ -245,11 +245,10 @@ _COMMON = ("experiment", "demos", "model", "control", "rollout", "record")
 
 @dataclasses.dataclass(frozen=True)
 class Kind:
-  """An experiment kind: `run` as 'module:function', the config sections it reads, and
-  whether `run` takes the resolved `experiments.pipeline.Context` (else the Config)."""
+  """An experiment kind: `run` as 'module:function' (`run(ctx, out_dir, recorder, progress)`,
+  ctx the resolved `experiments.pipeline.Context`) and the config sections it reads."""
   run: str
   sections: tuple[str, ...]
-  takes_context: bool = True
 
 
 KINDS = {
