@@ -293,11 +293,10 @@ class Evaluator:
   force_gain_bound: float = 1.0
 
   @classmethod
-  def from_config(cls, config: Config, times, env: sims.Env | None = None) -> "Evaluator":
-    """The Evaluator of a config at `times` (T,); pass the run's `env` (the default builds
-    one, for callers without a Context)."""
+  def from_config(cls, config: Config, times, env: sims.Env) -> "Evaluator":
+    """The Evaluator of a config at `times` (T,) on the run's `env` (`Context.env`: the
+    env is built once per run, never here)."""
     c = config.control
-    env = make_env(config) if env is None else env
     scoring = objective.from_config(config, len(times) * env.control_dt)
     return cls(env=env, times=tuple(float(x) for x in times), mode=c.horizon,
                feedforward=c.feedforward, scoring=scoring,
