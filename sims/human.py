@@ -121,14 +121,17 @@ def reference_height(reference, start_pos, target_pos):
   (start_pos, target_pos (B, d); the height is along the last axis: z, or x2 of a planar task).
 
   Measured at the same progress along the line (the projection on it), over the part of
-  the path between the two; numpy (host side).
+  the path between the two, up to where the path first reaches the target's progress
+  (`s >= 0.98`): a retreat that moves back over the line after the release (away and up
+  from the target) is not the carry; numpy (host side).
   """
   xs, xt = np.asarray(start_pos, np.float64), np.asarray(target_pos, np.float64)
   x = np.asarray(reference, np.float64)[..., :xs.shape[-1]]
   d = xt - xs
   s = np.einsum("btk,bk->bt", x - xs[:, None], d) / np.sum(d * d, axis=-1)[:, None]
   line_z = xs[:, None, -1] + s * d[:, None, -1]
-  inside = (s > 0.0) & (s < 1.0)
+  carry = np.cumsum(s >= 0.98, axis=-1) == 0  # before the path first reaches the target
+  inside = (s > 0.0) & (s < 1.0) & carry
   return np.max(np.where(inside, x[..., -1] - line_z, 0.0), axis=-1)
 
 

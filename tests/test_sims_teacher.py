@@ -98,3 +98,20 @@ def test_bad_variability_is_rejected_before_tracing():
   assert v.approach_timing == 0.3 and v.carry_timing is None
   with pytest.raises(ValueError, match="approach_timing"):
     demos_lib.Variability.from_keys({"approach_timing": [0.1, 0.2]})
+
+
+def test_reference_height_is_the_carrys_not_the_retreats():
+  from sims import human as human_lib
+  t = np.linspace(0.0, 1.0, 201)
+  s = np.clip((t - 0.2) / 0.5, 0.0, 1.0)
+  start, target = np.array([0.0, 0.0, 0.0]), np.array([0.4, 0.0, 0.05])
+  path = start + np.outer(s, target - start)
+  path[:, 2] += 0.08 * np.sin(np.pi * s) ** 2  # the carry's bump: 8 cm
+  back = t > 0.8  # the retreat: back over the line and 12 cm up
+  u = (t[back] - 0.8) / 0.2
+  path[back] = target + np.outer(u, [-0.06, 0.0, 0.12])
+  h = human_lib.reference_height(path[None], start[None], target[None])
+  assert h == pytest.approx([0.08], abs=2e-3)
+  planar = human_lib.reference_height(path[None][..., [0, 2]], start[None, [0, 2]],
+                                      target[None, [0, 2]])
+  assert planar == pytest.approx([0.08], abs=2e-3)
