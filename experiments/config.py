@@ -127,8 +127,9 @@ class ControlConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RolloutConfig:
-  robot: str = opt("wam", "simulated arm: wam (7-DOF Barrett WAM) | arm3 (3-joint test arm)",
-                   choices=("wam", "arm3"))
+  robot: str = opt("wam", "simulated robot: wam (7-DOF Barrett WAM) | arm3 (3-joint test arm) "
+                   "| planar (a point mass on two slide joints, for planar demonstrations, "
+                   "D = 7, from an npz; sims.planar)", choices=("wam", "arm3", "planar"))
   n_rollouts: int = opt(4, "B, closed-loop reproductions with randomized new frames (each "
                         "as long as the demonstrations)", lo=1)
   physics_dt: float = opt(0.002, "MuJoCo time step, s", lo=0.0, lo_open=True)

@@ -90,6 +90,9 @@ def from_sim(config: Config, key, env) -> Demos:
   """
   import experiments
 
+  if getattr(env, "spatial_dim", 3) != 3:
+    raise ConfigError("demos.source: the simulated teacher drives the arms; the planar robot "
+                      "takes recorded demonstrations (demos.source = npz)")
   c = config.demos
   options = dict(experiments.FAST_COMPILE_OPTIONS) if config.experiment.fast_compile else None
   try:

@@ -51,8 +51,17 @@ def keys(seed: int) -> dict[str, jax.Array]:
 
 
 def make_env(config: Config) -> sims.Env:
-  """The simulated robot and loop rates of the config (`rollout.*`, `experiment.dtype`)."""
+  """The simulated robot and loop rates of the config (`rollout.*`, `experiment.dtype`);
+  `rollout.robot = "planar"` gives a `sims.planar.PlanarEnv`."""
   ro = config.rollout
+  if ro.robot == "planar":
+    from sims import planar
+    try:
+      return planar.make_env(physics_dt=ro.physics_dt, control_dt=ro.control_dt,
+                             noise_std=ro.force_noise, shape_inertia=ro.inertia_shaping,
+                             dtype=jnp.dtype(config.experiment.dtype))
+    except ValueError as e:
+      raise ConfigError(f"rollout: {e}") from None
   try:
     return sims.make_env(ro.robot, physics_dt=ro.physics_dt, control_dt=ro.control_dt,
                          osc=sims.OSCConfig(shape_inertia=ro.inertia_shaping),
@@ -96,11 +105,18 @@ def compiler_options(fast_compile: bool):
 # Checks (ConfigError, before anything is traced).
 
 
-def check_demos(demos: data_lib.Demos) -> data_lib.Demos:
-  """The WAM experiments need D = 10 (`[t; x; xd; f]` in 3-D)."""
-  if demos.spatial_dim != 3:
-    raise ConfigError(f"demos.path: the experiments need D = 10 ([t; x; xd; f] in 3-D), got "
-                      f"D = {demos.data.shape[-1]}")
+def spatial_dim(env) -> int:
+  """d of the robot's task space: 2 for `sims.planar`, 3 for the arms."""
+  return int(getattr(env, "spatial_dim", 3))
+
+
+def check_demos(demos: data_lib.Demos, env=None) -> data_lib.Demos:
+  """The arms need D = 10 (`[t; x; xd; f]` in 3-D), the planar robot D = 7 (2-D)."""
+  d = spatial_dim(env)
+  if demos.spatial_dim != d:
+    robot = "the planar robot (rollout.robot = planar)" if d == 2 else "the arms"
+    raise ConfigError(f"demos.path: {robot} need D = {1 + 3 * d} ([t; x; xd; f] in {d}-D), "
+                      f"got D = {demos.data.shape[-1]}")
   return demos
 
 
@@ -143,8 +159,8 @@ def demonstrations(ctx: Context) -> data_lib.Demos:
   """The config's demonstrations (those saved with the model when `model.path` is set)."""
   if ctx.config.model.path:
     from experiments import saved
-    return check_demos(saved.load(ctx.config.model.path).demos)
-  return check_demos(data_lib.load_demos(ctx.config, ctx.keys["demos"], ctx.env))
+    return check_demos(saved.load(ctx.config.model.path).demos, ctx.env)
+  return check_demos(data_lib.load_demos(ctx.config, ctx.keys["demos"], ctx.env), ctx.env)
 
 
 def init_model(key, X, n_components: int, *, reg, method: str, n_active=None) -> tg.TPGMM:

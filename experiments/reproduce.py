@@ -23,6 +23,7 @@ import numpy as np
 import sims
 from experiments import data as data_lib
 from experiments import paper_checks, pipeline, saved, simulate
+from experiments.config import ConfigError
 
 
 def gain_limits(gains, physics_dt: float) -> dict:
@@ -84,21 +85,32 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   """Runs the experiment; returns the metrics (see the module docstring)."""
   config, env = ctx.config, ctx.env
   ro = config.rollout
+  if recorder.active and pipeline.spatial_dim(env) != 3:
+    raise ConfigError("record.enabled: the recording shows the arms in 3-D; set it to false "
+                      "for the planar robot (rollout.robot = planar)")
   with progress.stage("demonstrations"):
     demos = pipeline.demonstrations(ctx)
   save_demos(demos, out_dir)
   with progress.stage("model (loaded)" if config.model.path else "learning (EM)"):
     X, model, info, bic = pipeline.learn(config, demos, ctx.keys["init"])
     jax.block_until_ready(model)
-  origins, rotations = pipeline.new_frames(ctx.keys["frames"], *demos.frame_poses(),
-                                           ro.n_rollouts, ro.frame_jitter, ro.angle_jitter,
-                                           sm=env.sm)
-  pipeline.check_reach(env, origins, rotations)
+  d = pipeline.spatial_dim(env)
+  if d == 3:
+    origins, rotations = pipeline.new_frames(ctx.keys["frames"], *demos.frame_poses(),
+                                             ro.n_rollouts, ro.frame_jitter, ro.angle_jitter,
+                                             sm=env.sm)
+    pipeline.check_reach(env, origins, rotations)
+  else:  # the planar robot: no reach limit; frames turned in the plane
+    from sims import planar_sim
+    origins, rotations = planar_sim.new_frames(ctx.keys["frames"], *demos.frame_poses(),
+                                               ro.n_rollouts, ro.frame_jitter, ro.angle_jitter)
   times = pipeline.control_times(demos, ro.control_dt)
   ev = pipeline.Evaluator.from_config(config, times, env)
   with progress.stage("controllers (GMR, CARE)"):
-    gmm, cov, gains = jax.block_until_ready(
-        pipeline.controllers(config, ev, model, origins, rotations))
+    c = config.control
+    gmm, cov, gains = jax.block_until_ready(pipeline.controllers(
+        config, ev, model, origins, rotations,
+        pipeline.cost_matrix(c.r, c.ratio, tuple(c.shape)[:d])))
   nominal_gains = jax.tree.map(lambda a: np.asarray(a[0]), gains)
   saved.save(Path(out_dir) / saved.FILENAME, demos, model, info, bic, times, nominal_gains)
   with progress.stage("simulation (compile and run)"):

@@ -99,6 +99,8 @@ def run(config: Config, env: sims.Env, origins, rotations, times, gains, key) ->
   """Rollouts on `env` for frames (1 + B, 2, 3) / (1 + B, 2, 3, 3) (index 0: nominal) and
   gains with the same leading axis; see the module docstring."""
   import experiments
+  if getattr(env, "spatial_dim", 3) == 2:
+    return _run_planar(config, env, origins, rotations, gains, key)
   dtype = jnp.dtype(config.experiment.dtype)
   n_new = len(origins) - 1
   duration = float(times[-1])
@@ -149,6 +151,22 @@ def run(config: Config, env: sims.Env, origins, rotations, times, gains, key) ->
                    joints=traj.q[:n_sample],
                    humans=jax.tree.map(lambda a: np.asarray(a)[:n_new], human),
                    push_deviations=push_dev)
+
+
+def _run_planar(config: Config, env, origins, rotations, gains, key) -> SimResult:
+  """The same lanes on the planar robot (`sims.planar_sim.simulate`); a push along x3 is
+  along the plane's vertical, x2."""
+  import experiments
+  from sims import planar_sim
+  pt = config.perturbation
+  axes = tuple(dict.fromkeys(min(a, 2) for a in pt.axes)) if pt.enabled else ()
+  options = dict(experiments.FAST_COMPILE_OPTIONS) if config.experiment.fast_compile else None
+  out = planar_sim.simulate(env, origins, rotations, gains, key,
+                            optimal=1.0 if config.rollout.human == "optimal" else 0.0,
+                            axes=axes, push_time=pt.time, magnitude=pt.magnitude,
+                            width=pt.width, n_sample=config.record.n_sample,
+                            compiler_options=options)
+  return SimResult(**out, push_deviations={a: v[None] for a, v in out["deviations"].items()})
 
 
 def _pushed(config: Config, human, n: int, axis: int, duration: float, dtype):

@@ -75,6 +75,8 @@ class PlanarEnv:
   shape_inertia: bool
   vel_limit: float
 
+  spatial_dim = 2  # d of the task space (`experiments.pipeline.spatial_dim`)
+
 
 def mj_model(physics_dt: float = 0.002, mass: float = 2.5,
              force_limit: float = 200.0) -> mujoco.MjModel:

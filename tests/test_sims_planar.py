@@ -167,3 +167,37 @@ def test_planar_to_world_keeps_the_action():
   np.testing.assert_allclose(w @ np.swapaxes(w, -1, -2), np.broadcast_to(np.eye(3), w.shape),
                              atol=1e-12)
   np.testing.assert_allclose(np.linalg.det(w), 1.0, atol=1e-12)
+
+
+def test_planar_npz_runs_the_paper_experiment_from_the_cli(tmp_path, capsys, monkeypatch):
+  """`python -m experiments run paper` on a D = 7, P = 3 .npz with `rollout.robot = planar`:
+  EM, product, GMR, gains and closed-loop planar rollouts, metrics and the paper's claims."""
+  import json
+  from experiments.__main__ import main
+  monkeypatch.setenv("TPGMM_JAX_CACHE", "off")
+  planar_demos.to_npz(planar_demos.generate(jax.random.PRNGKey(4), 12, n_samples=N_SAMPLES,
+                                            duration=DURATION, n_frames=3), tmp_path / "d.npz")
+  sets = ["experiment.fast_compile=true", "demos.source=npz", f"demos.path={tmp_path / 'd.npz'}",
+          "rollout.robot=planar", "record.enabled=false", "model.n_components=10",
+          "rollout.n_rollouts=3"]
+  argv = ["run", "paper", "--out", str(tmp_path / "out"), "--quiet"]
+  for s in sets:
+    argv += ["--set", s]
+  assert main(argv) == 0, capsys.readouterr().err
+  out = capsys.readouterr().out
+  assert "the paper's claims over the run's reproductions" in out
+  m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+  assert m["rollouts_not_finite"] == 0 and m["riccati_failed"] == 0
+  assert m["placement_error"]["max"] < 0.02
+  assert m["paper_claims"]["fig6_carry_x1_over_x2x3"]["n"] == 4
+  assert set(m["paper_checks"]) == set(["fig6_begin_x2x3_over_x1", "fig6_end_x2x3_over_x1",
+                                        "fig6_carry_x1_over_x2x3",
+                                        "fig7_mid_deviation_x3_over_x1"])
+  # the planar robot takes recorded demonstrations; its recording is not written
+  for bad, key in ((["demos.source=sim"], "demos.source"), (["record.enabled=true"],
+                                                           "record.enabled")):
+    argv2 = [a for a in argv]
+    for s in bad:
+      argv2 += ["--set", s]
+    assert main(argv2) != 0
+    assert key in capsys.readouterr().err
