@@ -164,9 +164,9 @@ def _run_planar(config: Config, env, origins, rotations, gains, key) -> SimResul
   out = planar_sim.simulate(env, origins, rotations, gains, key,
                             optimal=1.0 if config.rollout.human == "optimal" else 0.0,
                             axes=axes, push_time=pt.time, magnitude=pt.magnitude,
-                            width=pt.width, n_sample=config.record.n_sample,
-                            compiler_options=options)
-  return SimResult(**out, push_deviations={a: v[None] for a, v in out["deviations"].items()})
+                            width=pt.width, n_push=pt.n_frames,
+                            n_sample=config.record.n_sample, compiler_options=options)
+  return SimResult(**out)
 
 
 def _pushed(config: Config, human, n: int, axis: int, duration: float, dtype):

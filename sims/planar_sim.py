@@ -111,18 +111,33 @@ def partners(key: jax.Array, n_new: int, duration: float, heights, *, optimal: f
   return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), sampled, stacked)
 
 
+def _with_pulse(human, n: int, axis: int, duration: float, push_time: float,
+                magnitude: float, width: float):
+  """The first n partners of `human` with one pulse along `axis` (1-based) added."""
+  dtype = human.grasp_time.dtype
+  centre, half = push_time * duration, 0.5 * width
+  force = jnp.zeros(2, dtype).at[axis - 1].set(magnitude)
+  h = jax.tree.map(lambda v: v[:n], human)
+  return h._replace(pulse_start=jnp.full((n, 1), centre - half, dtype),
+                    pulse_end=jnp.full((n, 1), centre + half, dtype),
+                    pulse_force=jnp.broadcast_to(force, (n, 1, 2)))
+
+
 def simulate(env: planar.PlanarEnv, origins, rotations, gains, key: jax.Array, *,
              optimal: float = 0.0, axes=(1, 2), push_time: float = 0.5,
-             magnitude: float = 10.0, width: float = 0.3, n_sample: int = 4,
+             magnitude: float = 10.0, width: float = 0.3, n_push: int = 0, n_sample: int = 4,
              compiler_options: dict | None = None) -> dict:
   """Rollouts for frames (1 + B, P, 2) / (1 + B, P, 2, 2) (index 0: nominal; frames 0 and 1
-  are the start and target) and gains with the same leading axis.
+  are the start and target) and gains with the same leading axis; the first `n_push` new
+  frame sets are also pushed along each axis (their own partner and noise key).
 
   Returns:
     the fields of `experiments.simulate.SimResult` by name: times (T,), positions (B, T, 2),
     metrics (`planar.Metrics`, numpy, B leading), per_step {"tracking_error": (B, T)},
     nominal (`planar.Trajectory`, numpy), deviations / pulses / push_forces /
-    push_positions (pushed axis -> (T, 2)), joints (S, T, 2), humans (B leading).
+    push_positions (pushed axis -> (T, 2)), joints (S, T, 2), humans (B leading),
+    push_deviations (pushed axis -> (1 + n_push, T, 2): the nominal's, then the pushed new
+    frame sets' from their unpushed runs).
   """
   dtype = env.mx.opt.timestep.dtype
   origins, rotations = np.asarray(origins), np.asarray(rotations)
@@ -132,14 +147,20 @@ def simulate(env: planar.PlanarEnv, origins, rotations, gains, key: jax.Array, *
                                        origins[:, 1])
   human = partners(key, n_new, duration, heights, optimal=optimal, axes=axes,
                    push_time=push_time, magnitude=magnitude, width=width, dtype=dtype)
-  lane = np.concatenate([np.arange(1, n_new + 1), np.zeros(1 + len(axes), int)])
+  n_base = n_new + 1 + len(axes)
+  n_push = min(int(n_push), n_new)
+  human = jax.tree.map(lambda *xs: jnp.concatenate(xs), human, *[
+      _with_pulse(human, n_push, a, duration, push_time, magnitude, width) for a in axes])
+  lane = np.concatenate([np.arange(1, n_new + 1), np.zeros(1 + len(axes), int)]
+                        + [np.arange(1, n_push + 1)] * len(axes))
   f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
   o, r = origins[lane], rotations[lane]
   task = planar.Task(f(o[:, 0]), f(r[:, 0]), f(o[:, 1]), f(r[:, 1]))
   g = jax.tree.map(lambda a: f(np.asarray(a)[lane]), gains._replace(riccati=None,
                                                                     converged=None))
   g = g._replace(riccati=None, converged=None)
-  keys = jax.random.split(jax.random.fold_in(key, 1), len(lane))
+  keys = jax.random.split(jax.random.fold_in(key, 1), n_base)
+  keys = jnp.concatenate([keys] + [keys[:n_push]] * len(axes))
   res = planar.rollout_batch(env, g, task, human, keys, compiler_options=compiler_options)
   traj = jax.tree.map(np.asarray, res.traj)
   metrics = jax.tree.map(lambda v: np.asarray(v)[:n_new], res.metrics)
@@ -154,11 +175,15 @@ def simulate(env: planar.PlanarEnv, origins, rotations, gains, key: jax.Array, *
     on = (t[:, None] >= np.asarray(human.pulse_start[li])) & (
         t[:, None] < np.asarray(human.pulse_end[li]))
     pulse[a] = on.astype(np.float64) @ np.asarray(human.pulse_force[li], np.float64)
+  push_dev = {a: np.concatenate([dev[a][None], traj.x[n_base + i * n_push:
+                                                     n_base + (i + 1) * n_push]
+                                 - traj.x[:n_push]]) for i, a in enumerate(axes)}
   return dict(times=t, positions=traj.x[:n_new], metrics=metrics,
               per_step={"tracking_error": track[:n_new]}, nominal=nominal, deviations=dev,
               pulses=pulse, push_forces=force, push_positions=pos,
               joints=traj.q[:min(n_sample, n_new)],
-              humans=jax.tree.map(lambda a: np.asarray(a)[:n_new], human))
+              humans=jax.tree.map(lambda a: np.asarray(a)[:n_new], human),
+              push_deviations=push_dev)
 
 
 def to_world(x: np.ndarray) -> np.ndarray:

@@ -179,7 +179,7 @@ def test_planar_npz_runs_the_paper_experiment_from_the_cli(tmp_path, capsys, mon
                                             duration=DURATION, n_frames=3), tmp_path / "d.npz")
   sets = ["experiment.fast_compile=true", "demos.source=npz", f"demos.path={tmp_path / 'd.npz'}",
           "rollout.robot=planar", "record.enabled=false", "model.n_components=10",
-          "rollout.n_rollouts=3"]
+          "rollout.n_rollouts=3", "perturbation.n_frames=2"]
   argv = ["run", "paper", "--out", str(tmp_path / "out"), "--quiet"]
   for s in sets:
     argv += ["--set", s]
@@ -190,6 +190,7 @@ def test_planar_npz_runs_the_paper_experiment_from_the_cli(tmp_path, capsys, mon
   assert m["rollouts_not_finite"] == 0 and m["riccati_failed"] == 0
   assert m["placement_error"]["max"] < 0.02
   assert m["paper_claims"]["fig6_carry_x1_over_x2x3"]["n"] == 4
+  assert m["paper_claims"]["fig7_mid_deviation_x3_over_x1"]["n"] == 3
   assert set(m["paper_checks"]) == set(["fig6_begin_x2x3_over_x1", "fig6_end_x2x3_over_x1",
                                         "fig6_carry_x1_over_x2x3",
                                         "fig7_mid_deviation_x3_over_x1"])
