@@ -4,8 +4,14 @@
 covariances, condition numbers log-uniform in [1, cond_max]), `R = 0.01 I_6`, in float32 and
 float64 on the default JAX device, beside scipy's `solve_continuous_are` looped on the CPU in
 the same run (single-threaded BLAS, see below). Accuracy: the max relative (Frobenius) error
-against float64 scipy over the first `--check` problems. With `--chunk`, B is solved as
+against float64 scipy over the first `--check` problems, of S and of the gain
+`K = R^{-1} B^T S` (6 x 9, what the controller uses). With `--chunk`, B is solved as
 ceil(B / chunk) device calls of `chunk` problems each (one compiled shape).
+
+Mixed precision (row "float32+f64 step"): the float32 solve, then one Newton-Kleinman step in
+float64 (`S <- S + E`, `A_c^T E + E A_c = -F(S)` with F and the Lyapunov solve, Smith's
+doubling `care_path.solve_lyapunov_smith`, in float64); timed as both together (its
+residual, failed and iteration columns are the float32 solve's).
 
 Usage:
   python benchmarks/bench_care.py                      # CPU defaults: B = 1e3, 1e4
@@ -29,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sl
 
-from tpgmm_jax import care
+from tpgmm_jax import care, care_path
 from tpgmm_jax.system import force_augmented_system
 
 
@@ -60,6 +66,14 @@ def rel_err(s, ref):
   return float(np.max(np.linalg.norm(s - ref, axis=(1, 2)) / np.linalg.norm(ref, axis=(1, 2))))
 
 
+def newton_step_f64(s32, a, b, q, r):
+  """One Newton-Kleinman step on Eq. (21) in float64 from a float32 solution: (n, n)."""
+  s = s32.astype(jnp.float64)
+  g = b @ jnp.linalg.solve(r, b.T)
+  e, _, _ = care_path.solve_lyapunov_smith(a - care.mm(g, s), care.care_residual(s, a, b, q, r))
+  return care.sym(s + e)
+
+
 def main():
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   p.add_argument("--batch", default="1e3,1e4", help="comma-separated batch sizes B")
@@ -69,6 +83,8 @@ def main():
   p.add_argument("--scipy-count", type=int, default=200, help="scipy solves timed")
   p.add_argument("--chunk", type=int, default=0, help="max problems per device call (0: all)")
   p.add_argument("--repeats", type=int, default=3)
+  p.add_argument("--mixed", action="store_true",
+                 help="also the float32 solve plus one float64 Newton step")
   args = p.parse_args()
   jax.config.update("jax_enable_x64", True)
   batches = [int(float(b)) for b in args.batch.split(",")]
@@ -92,13 +108,22 @@ def main():
   print(f"scipy solve_continuous_are (CPU, float64, looped): {scipy_rate:,.0f} solves/s; "
         f"max relative residual {res_scipy.max():.1e}")
   print()
-  print("| dtype | B | time (s) | solves/s | vs scipy | max rel err vs scipy f64 | "
-        "max residual | failed | max iters |")
-  print("|---|---|---|---|---|---|---|---|---|")
-  for dtype_name in args.dtypes.split(","):
-    dtype = jnp.dtype(dtype_name)
-    solve = jax.jit(jax.vmap(care.solve_care_result, (None, None, 0, None)))
+  print("| dtype | B | time (s) | solves/s | vs scipy | max rel err S vs scipy f64 | "
+        "max rel err K | max residual | failed | max iters |")
+  print("|---|---|---|---|---|---|---|---|---|---|")
+  gain = lambda s: np.asarray(s, np.float64)[:, 3:, :] / 0.01  # K = R^{-1} B^T S, R = 0.01 I
+  for dtype_name in args.dtypes.split(",") + (["float32+f64 step"] if args.mixed else []):
+    mixed = dtype_name == "float32+f64 step"
+    dtype = jnp.dtype("float32" if mixed else dtype_name)
+    solve = jax.vmap(care.solve_care_result, (None, None, 0, None))
     a_d, b_d, r_d = (jnp.asarray(x, dtype) for x in (a, b, r))
+    if mixed:
+      a64, b64, r64 = (jnp.asarray(x, jnp.float64) for x in (a, b, r))
+      step = jax.vmap(newton_step_f64, (0, None, None, 0, None))
+      solve_fn = jax.jit(lambda a_, b_, q_, r_: (lambda out: out._replace(S=step(
+          out.S, a64, b64, q_.astype(jnp.float64), r64)))(solve(a_, b_, q_, r_)))
+    else:
+      solve_fn = jax.jit(solve)
     for batch in batches:
       chunk = args.chunk if 0 < args.chunk < batch else batch
       n_chunks = -(-batch // chunk)  # B rounded up to whole chunks
@@ -106,17 +131,18 @@ def main():
                                     mode="wrap"), dtype) for i in range(n_chunks)]
 
       def run(q_devs=q_devs):
-        return [solve(a_d, b_d, q_dev, r_d) for q_dev in q_devs]
+        return [solve_fn(a_d, b_d, q_dev, r_d) for q_dev in q_devs]
 
       outs, seconds = time_call(run, repeats=args.repeats)
       out = outs[0]
       n_chk = min(args.check, chunk)
       err = rel_err(out.S[:n_chk], s_ref[:n_chk])
+      err_k = rel_err(gain(out.S[:n_chk]), gain(s_ref[:n_chk]))
       failed = sum(int(care.count_failed(o)) for o in outs)
       rate = n_chunks * chunk / seconds
       print(f"| {dtype_name} | {batch:,} | {seconds:.4f} | {rate:,.0f} | "
-            f"{rate / scipy_rate:,.1f}x | {err:.1e} | {float(jnp.max(out.residual)):.1e} | "
-            f"{failed} | {int(jnp.max(out.iterations))} |")
+            f"{rate / scipy_rate:,.1f}x | {err:.1e} | {err_k:.1e} | "
+            f"{float(jnp.max(out.residual)):.1e} | {failed} | {int(jnp.max(out.iterations))} |")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ times over the 10 s (Eqs. (10)-(15)), then `jax.jit(jax.vmap(impedance_gains))` 
 trajectories with the shipped control settings (R = 0.01 I, passive coupling, the covariance
 floor), once with `care_solver="per_step"` (the paper's one independent CARE per step: the
 baseline) and once with the default path solver (Newton warm-started from the previous
-step, `tpgmm_jax.care_path`). Timed after compilation (median of repeats), per rollout.
+step, `tpgmm_jax.care_path`). Timed after compilation (median of repeats, the two interleaved), per rollout.
 
 Accuracy of the gains: for every step of every rollout, the relative Frobenius error of the
 full gain `K_t = R^{-1} B^T S_t` (6 x 9: K^P, K^V, K^F and the human's rows) of the path
@@ -89,14 +89,17 @@ def rel_err(k, ref):
   return float(np.max(np.linalg.norm(k - ref, axis=(-2, -1)) / np.linalg.norm(ref, axis=(-2, -1))))
 
 
-def median_time(fn, *args, repeats):
-  jax.block_until_ready(fn(*args))
-  times = []
+def interleaved_times(fns, *args, repeats):
+  """Median wall time of each fn(*args) after compilation, the repeats interleaved (so that
+  load from other jobs on a shared machine falls on every fn alike)."""
+  outs = {name: jax.block_until_ready(fn(*args)) for name, fn in fns.items()}
+  times = {name: [] for name in fns}
   for _ in range(repeats):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    times.append(time.perf_counter() - t0)
-  return out, float(np.median(times))
+    for name, fn in fns.items():
+      t0 = time.perf_counter()
+      jax.block_until_ready(fn(*args))
+      times[name].append(time.perf_counter() - t0)
+  return outs, {name: float(np.median(t)) for name, t in times.items()}
 
 
 def main():
@@ -106,7 +109,7 @@ def main():
   p.add_argument("--dtypes", default="float32,float64")
   p.add_argument("--coupling", default="passive", choices=gains.COUPLINGS)
   p.add_argument("--no-floor", action="store_true", help="no covariance floor")
-  p.add_argument("--repeats", type=int, default=3)
+  p.add_argument("--repeats", type=int, default=5)
   args = p.parse_args()
   jax.config.update("jax_enable_x64", True)
   floor = None if args.no_floor else FLOOR
@@ -125,12 +128,10 @@ def main():
     r = 0.01 * jnp.eye(6, dtype=dtype)
     for batch in batches:
       mean, cov, dt = trajectories(batch, args.steps, dtype)
-      outs = {}
-      secs = {}
-      for solver in ("per_step", "path"):
-        fn = jax.jit(jax.vmap(lambda m, c, solver=solver: gains.impedance_gains(
-            m, c, r, dt=dt, cov_floor=floor, coupling=args.coupling, care_solver=solver)))
-        outs[solver], secs[solver] = median_time(fn, mean, cov, repeats=args.repeats)
+      fns = {solver: jax.jit(jax.vmap(lambda m, c, solver=solver: gains.impedance_gains(
+          m, c, r, dt=dt, cov_floor=floor, coupling=args.coupling, care_solver=solver)))
+             for solver in ("per_step", "path")}
+      outs, secs = interleaved_times(fns, mean, cov, repeats=args.repeats)
       k_ref, k_new = full_gain(outs["per_step"]), full_gain(outs["path"])
       # scipy float64 on rollout 0, from Q_t as impedance_gains builds it (in float64)
       q0 = np.asarray(precisions(jnp.asarray(cov[0], jnp.float64), floor, args.coupling,

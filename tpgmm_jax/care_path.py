@@ -14,14 +14,17 @@ stabilizing, and from a stabilizing start Kleinman's iteration converges to the 
 solution monotonically (after its first step), however far Q_t is from Q_{t-1}. This module
 runs that as one `lax.scan` forward in t; the first step is a full `care` solve.
 
-Start of each step: the linear extrapolation `2 S_{t-1} - S_{t-2}` where it is closer to the
-solution than S_{t-1} (decided by the residual of Eq. (21) at both, one product each), else
-S_{t-1}. Stopping: a step stops once the update is small, `|E|_F / |S|_F <= newton_tol`
-(default 1e-8 in float64, 1e-5 in float32: the error left after it is about its square times
-the problem's conditioning), or once rounding stalls the quadratic decrease (an update below
+Start of each step: the linear extrapolation `2 S_{t-1} - S_{t-2}` where its residual of
+Eq. (21) is the smaller, else S_{t-1}; Newton restarts once from S_{t-1} if the
+extrapolation's first update diverges or exceeds 3x the extrapolation step (a start that is
+not stabilizing, or barely: Kleinman's iteration then only halves the error per update). Stopping: a step stops once the update is small, `|E|_F / |S|_F <= newton_tol`
+(default 1e-11 in float64, 1e-5 in float32: the error left after it is about its square times
+the problem's conditioning), or once the next update, predicted from the quadratic rate of
+the last two (`delta_k^3 / delta_{k-1}^2`), is below newton_tol / 10 (this saves the update
+that would only confirm convergence), or once rounding stalls the decrease (an update below
 sqrt(newton_tol) no smaller than half the previous one); at most `max_newton` updates (a
-smooth GMR trajectory needs 2-4 in float64, 1-4 in float32; unrelated consecutive Q need
-10-16, Kleinman's iteration being slow far from the solution).
+GMR trajectory at T = 200 over 10 s needs 2-5; unrelated consecutive Q need 10-16,
+Kleinman's iteration being slow far from the solution).
 
 The Lyapunov equation of each Newton step is solved by Smith's doubling
 (`solve_lyapunov_smith`): one 9 x 9 inverse and ~12 x 3 products, a quarter of the sign
@@ -68,8 +71,8 @@ class CarePathResult(NamedTuple):
 
 
 def default_newton_tol(dtype) -> float:
-  """The Newton stopping threshold on `|E|_F / |S|_F`: 1e-8 (float64), 1e-5 (float32)."""
-  return 1e-8 if jnp.finfo(dtype).bits >= 64 else 1e-5
+  """The Newton stopping threshold on `|E|_F / |S|_F`: 1e-11 (float64), 1e-5 (float32)."""
+  return 1e-11 if jnp.finfo(dtype).bits >= 64 else 1e-5
 
 
 def solve_lyapunov_smith(a, c, max_iter: int = 60):
@@ -160,6 +163,9 @@ def _solve_path(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine):
     use_pred = jnp.linalg.norm(fp) < jnp.linalg.norm(f1)
     s0 = jnp.where(use_pred, pred, carry.s1)
     f0 = jnp.where(use_pred, fp, f1)
+    # A first update 3x larger than the extrapolation's own step means the extrapolation was
+    # the worse start (a smaller residual, yet outside Newton's fast region).
+    jump = jnp.linalg.norm(carry.s1 - carry.s2) / jnp.linalg.norm(carry.s1)
 
     def cond(st):
       return (st.k < max_newton) & ~st.done
@@ -170,11 +176,15 @@ def _solve_path(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine):
       f_new, _ = residual(s_new, q_t)
       # Done at the tolerance, or where rounding stops the quadratic decrease (a small
       # update no smaller than half the last one). A non-finite update from the
-      # extrapolated start (not stabilizing: Smith's sum diverges) restarts once from
-      # S_{t-1}, which is stabilizing.
+      # extrapolated start (not stabilizing: Smith's sum diverges), or one larger than the
+      # 3x the extrapolation step, restarts once from S_{t-1}, which is stabilizing.
       stalled = (delta < stall_tol) & (delta > 0.5 * st.delta)
-      restart = ~jnp.isfinite(delta) & st.from_pred
-      done = (~(delta > newton_tol) | stalled) & ~restart
+      # Quadratic convergence, delta_{k+1} ~ C delta_k^2 with C = delta_k / delta_{k-1}^2:
+      # stop when the next update (about the error left now) is predicted below tol / 10.
+      next_update = jnp.where(jnp.isfinite(st.delta), delta * jnp.square(delta / st.delta),
+                              jnp.inf)
+      restart = st.from_pred & (~jnp.isfinite(delta) | (delta > 3 * jump))
+      done = (~(delta > newton_tol) | (next_update < 0.1 * newton_tol) | stalled) & ~restart
       return _NewtonState(s=jnp.where(restart, carry.s1, s_new),
                           f=jnp.where(restart, f1, f_new), k=st.k + 1,
                           delta=jnp.where(restart, jnp.inf, delta), done=done,

@@ -81,17 +81,18 @@ def log_joint(model: TPGMM, X: jax.Array) -> jax.Array:
   """
   d = X.shape[-1]
   chol = jnp.linalg.cholesky(model.covs)  # (K, P, D, D), Sigma = L L^T
-  # L^{-1} by one triangular solve per (i, j), then all M datapoints in one matmul
-  # (as scikit-learn does): z = L^{-1} (x - mu), log N = -|z|^2 / 2 - log|L| - D log(2 pi) / 2.
+  # L^{-1} by one triangular solve per (i, j); then z = L^{-1} x for all K components at once
+  # as one product per frame, (M, D) x (D, K D), laid out (P, M, K, D) as the product gives
+  # it, so that subtracting L^{-1} mu, squaring and summing over (P, D) fuse into one pass:
+  # log N = -|z|^2 / 2 - log|L| - D log(2 pi) / 2.
   inv_chol = solve_triangular(chol, jnp.broadcast_to(jnp.eye(d, dtype=chol.dtype), chol.shape),
                               lower=True)
-  z = (jnp.einsum("kpde,mpe->mkpd", inv_chol, X, precision=HIGHEST)
-       - jnp.einsum("kpde,kpe->kpd", inv_chol, model.means,
-                    precision=HIGHEST))  # (M, K, P, D)
+  zx = jnp.einsum("mpe,kpde->pmkd", X, inv_chol, precision=HIGHEST)  # (P, M, K, D)
+  zmu = jnp.einsum("kpde,kpe->pkd", inv_chol, model.means, precision=HIGHEST)  # (P, K, D)
+  sq = jnp.sum(jnp.square(zx - zmu[:, None]), axis=(0, 3))  # (M, K)
   half_logdet = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=(-1, -2))  # (K,)
   p = X.shape[1]
-  logdens = (-0.5 * jnp.sum(z * z, axis=(-1, -2)) - half_logdet
-             - 0.5 * p * d * math.log(2.0 * math.pi))  # (M, K)
+  logdens = -0.5 * sq - half_logdet - 0.5 * p * d * math.log(2.0 * math.pi)  # (M, K)
   return logdens + log_weights(model.weights)
 
 
@@ -133,12 +134,20 @@ def m_step(X: jax.Array, resp: jax.Array, *, reg, previous: TPGMM | None = None)
   nk = resp.sum(axis=0)  # (K,)
   empty = nk <= m * jnp.finfo(dtype).eps
   safe = jnp.where(empty, jnp.ones_like(nk), nk)
-  sums = jnp.matmul(resp.T, X.reshape(m, p * d), precision=HIGHEST)
-  means = sums.reshape(k, p, d) / safe[:, None, None]
-  diff = jnp.swapaxes(X, 0, 1)[None] - means[:, :, None]  # (K, P, M, D)
-  weighted = diff * resp.T[:, None, :, None]
-  scatter = jnp.einsum("kpmd,kpme->kpde", weighted, diff, precision=HIGHEST)
-  covs = scatter / safe[:, None, None, None]
+  # Means about the data's mean per frame g, by one product; covariances about the previous
+  # means c (close to the new ones, so float32's cancellation in `second - dm dm^T` stays
+  # small) as the Gram matrix of `sqrt(h) (x - c)`: one (K, P, M, D) tensor, used twice.
+  center = jnp.mean(X, axis=0)  # (P, D)
+  sums = jnp.matmul(resp.T, (X - center).reshape(m, p * d), precision=HIGHEST)
+  means = sums.reshape(k, p, d) / safe[:, None, None] + center  # (K, P, D)
+  ref = (jnp.broadcast_to(center, (k, p, d)) if previous is None
+         else previous.means.astype(dtype))
+  pos = resp > 0
+  root = jnp.where(pos, jnp.sqrt(jnp.where(pos, resp, 1.0)), 0.0)  # finite gradient at 0
+  w = root.T[:, None, :, None] * (jnp.swapaxes(X, 0, 1)[None] - ref[:, :, None, :])
+  second = jnp.einsum("kpmd,kpme->kpde", w, w, precision=HIGHEST)  # (K, P, D, D)
+  dm = means - ref
+  covs = second / safe[:, None, None, None] - dm[..., :, None] * dm[..., None, :]
   covs = symmetrize(covs) + jnp.asarray(reg, dtype) * jnp.eye(d, dtype=dtype)
   if previous is None:
     prev_means = jnp.zeros((k, p, d), dtype)
