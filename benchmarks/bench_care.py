@@ -10,8 +10,9 @@ ceil(B / chunk) device calls of `chunk` problems each (one compiled shape).
 
 Mixed precision (row "float32+f64 step"): the float32 solve, then one Newton-Kleinman step in
 float64 (`S <- S + E`, `A_c^T E + E A_c = -F(S)` with F and the Lyapunov solve, Smith's
-doubling `care_path.solve_lyapunov_smith`, in float64); timed as both together (its
-residual, failed and iteration columns are the float32 solve's).
+doubling `care_path.solve_lyapunov_smith`, in float64, on the float64 Q); timed as both
+together, with Q also sent in float64 (its residual, failed and iteration columns are the
+float32 solve's).
 
 Usage:
   python benchmarks/bench_care.py                      # CPU defaults: B = 1e3, 1e4
@@ -120,18 +121,22 @@ def main():
     if mixed:
       a64, b64, r64 = (jnp.asarray(x, jnp.float64) for x in (a, b, r))
       step = jax.vmap(newton_step_f64, (0, None, None, 0, None))
-      solve_fn = jax.jit(lambda a_, b_, q_, r_: (lambda out: out._replace(S=step(
-          out.S, a64, b64, q_.astype(jnp.float64), r64)))(solve(a_, b_, q_, r_)))
+      # the float64 step sees the float64 Q (rounding Q to float32 alone moves S by up to
+      # cond(Q) eps32 at cond 1e8)
+      solve_fn = jax.jit(lambda a_, b_, q_, r_, q64: (lambda out: out._replace(S=step(
+          out.S, a64, b64, q64, r64)))(solve(a_, b_, q_, r_)))
     else:
-      solve_fn = jax.jit(solve)
+      solve_fn = jax.jit(lambda a_, b_, q_, r_, q64: solve(a_, b_, q_, r_))
     for batch in batches:
       chunk = args.chunk if 0 < args.chunk < batch else batch
       n_chunks = -(-batch // chunk)  # B rounded up to whole chunks
-      q_devs = [jnp.asarray(np.take(q_all, np.arange(i * chunk, (i + 1) * chunk), axis=0,
-                                    mode="wrap"), dtype) for i in range(n_chunks)]
+      q_np = [np.take(q_all, np.arange(i * chunk, (i + 1) * chunk), axis=0, mode="wrap")
+              for i in range(n_chunks)]
+      q_devs = [jnp.asarray(q, dtype) for q in q_np]
+      q_64 = [jnp.asarray(q, jnp.float64) if mixed else None for q in q_np]
 
-      def run(q_devs=q_devs):
-        return [solve_fn(a_d, b_d, q_dev, r_d) for q_dev in q_devs]
+      def run(q_devs=q_devs, q_64=q_64):
+        return [solve_fn(a_d, b_d, q_dev, r_d, q64) for q_dev, q64 in zip(q_devs, q_64)]
 
       outs, seconds = time_call(run, repeats=args.repeats)
       out = outs[0]
