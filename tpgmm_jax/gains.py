@@ -282,11 +282,17 @@ def infinite_horizon_gains(a, b, q, r, c, *, care_solver: str = "auto", max_iter
                      f"{np.shape(r)}; use 'per_step'")
   if one_r and care_solver != "per_step":
     res = care_path.solve_care_path(a, b, q, r, max_iter=max_iter, refine=refine)
-    k, ff = jax.vmap(lambda s_, c_: _feedforward_term(a, b, s_, r, c_))(res.S, c)
   else:
     rs = jnp.broadcast_to(r, q.shape[:1] + np.shape(r)[-2:])
     res = jax.vmap(lambda q_, r_: care.solve_care_result(
         a, b, q_, r_, max_iter=max_iter, refine=refine))(q, rs)
+  if one_r:  # R^{-1} B^T once for the trajectory
+    rinv_bt = spd_solve(r, b.T)
+    k = mm(rinv_bt[None], res.S)
+    acl_t = jnp.swapaxes(a[None] - mm(b[None], k), -1, -2)
+    dvec = jnp.linalg.solve(acl_t, mm(res.S, c[..., None]))
+    ff = mm(rinv_bt[None], dvec)[..., 0]
+  else:
     k, ff = jax.vmap(lambda s_, r_, c_: _feedforward_term(a, b, s_, r_, c_))(res.S, rs, c)
   return RiccatiGains(riccati=res.S, gain=k, feedforward=ff, converged=res.converged)
 
