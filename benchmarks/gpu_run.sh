@@ -26,8 +26,10 @@ for stage in "$@"; do
     smoke)   cmd="python3 benchmarks/gpu_smoke.py" ;;
     em)      cmd="python3 benchmarks/bench_em.py --batch 1000" ;;
     care)    cmd="python3 benchmarks/bench_care.py --batch 1e4,1e5,1e6 --chunk 250000 --mixed" ;;
-    gains)   cmd="python3 benchmarks/bench_gains.py --batch 1024,4096" ;;
-    gains_cb) cmd="env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL python3 benchmarks/bench_gains.py --batch 1024,4096" ;;
+    gains)   limit="${STAGE_TIMEOUT:-570}"  # 8 compiles: 2 dtypes x 2 B x (per-step, path)
+             cmd="python3 benchmarks/bench_gains.py --batch 1024,4096" ;;
+    gains_cb) limit="${STAGE_TIMEOUT:-570}"
+             cmd="env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL python3 benchmarks/bench_gains.py --batch 1024,4096" ;;
     rollout) cmd="python3 benchmarks/bench_rollout.py --batch 1024 4096 16384 65536 --grad-batch 1024" ;;
     sweep)   cmd="python3 benchmarks/bench_sweep.py" ;;
     scaling) cmd="python3 benchmarks/bench_scaling.py" ;;
