@@ -28,6 +28,11 @@ import sims
 from experiments import config as config_lib, pipeline, progress, tune
 
 
+def say(*parts) -> None:
+  """A progress line, printed at once (a stage cut off by its time limit keeps its rows)."""
+  print(*parts, flush=True)
+
+
 def timed(fn, *args, reps: int):
   """(compile + first call s, median of `reps` later calls s, last output)."""
   t0 = time.perf_counter()
@@ -47,6 +52,8 @@ def main():
   p.add_argument("--steps", type=int, default=5, help="tuning steps timed at the end")
   p.add_argument("--reps", type=int, default=3)
   p.add_argument("--set", dest="overrides", action="append", default=[])
+  p.add_argument("--parts", action="store_true",
+                 help="also time the gains and the rollouts alone, and the other checkpointing")
   a = p.parse_args()
   sets = ["tune.n_heldout_frames=1", "record.enabled=false"] + a.overrides
   if a.frames:
@@ -56,6 +63,7 @@ def main():
   t0 = time.perf_counter()
   st = tune.setup(ctx, progress.Progress(quiet=True))
   setup_s = time.perf_counter() - t0
+  say(f"device {jax.devices()[0].device_kind}; setup (demos, EM, IK) {setup_s:.1f} s")
   _, theta = tune.initial_params(config)
   cost = tune.cost_from_params(theta, config.tune.parameterization)
   model, train, ev = st.model, st.train, st.evaluator
@@ -65,18 +73,54 @@ def main():
 
   c_fwd, fwd, _ = timed(st.tuner.evaluate, cost, model, train, reps=a.reps)
   rows.append(("forward (evaluate)", fwd, c_fwd, 1.0))
+  say("row", rows[-1])
   c_grad, grad, _ = timed(st.tuner.value_and_grad, theta, model, train, reps=a.reps)
   rows.append(("grad (value_and_grad)", grad, c_grad, grad / fwd))
+  say("row", rows[-1])
+
+  if a.parts:
+    rows += parts(ev, model, train, ctx, config, st, theta, cost, fwd, a.reps)
+  first = tune.evaluate_at(st.tuner, theta, st.tuner.optimizer.init(theta), model, train)
+
+  class Guard:
+    def kick(self):
+      pass
+
+  t0 = time.perf_counter()
+  rec = tune.optimize(st.tuner, first, model, train, a.steps, guard=Guard())
+  per_step = (time.perf_counter() - t0) / max(a.steps, 1)
+  rows.append((f"tune step (mean of {a.steps})", per_step, float("nan"), per_step / fwd))
+  say("row", rows[-1])
+
+  dev = jax.devices()[0]
+  print(f"device: {dev.platform} {dev.device_kind}; jax {jax.__version__}; "
+        f"dtype {config.experiment.dtype}; B = {b} rollouts x {len(st.times)} control steps x "
+        f"{ev.env.n_sub} physics steps ({n_phys} sequential); checkpoint "
+        f"{'on' if ev.env.checkpoint else 'off'}; setup {setup_s:.1f} s")
+  print("| what | s per call | compile + first call, s | / forward |")
+  print("|---|---|---|---|")
+  for name, t, c, ratio in rows:
+    print(f"| {name} | {t:.3f} | {c:.1f} | {ratio:.2f} |")
+  print(f"per physics step: forward {fwd / n_phys * 1e3:.3f} ms, grad {grad / n_phys * 1e3:.3f} "
+        f"ms; objective {rec['history'][0]:.4g} -> {rec['history'][-1]:.4g} over {a.steps} "
+        f"steps, {len(rec['rejected'])} rejected")
+
+
+def parts(ev, model, train, ctx, config, st, theta, cost, fwd, reps):
+  """Rows: the gains alone, the rollouts alone (gains fixed), the other checkpointing."""
+  rows = []
 
   def gains_sum(cost):
     g = jax.vmap(ev.gains, in_axes=(None, 0, 0, None))(model, train.origins, train.rotations,
                                                        cost)
     return jnp.sum(g.stiffness) + jnp.sum(g.damping) + jnp.sum(g.force_gain)
 
-  c, t, _ = timed(jax.jit(gains_sum), cost, reps=a.reps)
+  c, t, _ = timed(jax.jit(gains_sum), cost, reps=reps)
   rows.append(("gains only, forward", t, c, t / fwd))
-  c, t, _ = timed(jax.jit(jax.grad(gains_sum)), cost, reps=a.reps)
+  say("row", rows[-1])
+  c, t, _ = timed(jax.jit(jax.grad(gains_sum)), cost, reps=reps)
   rows.append(("gains only, grad", t, c, t / fwd))
+  say("row", rows[-1])
 
   gains = jax.jit(jax.vmap(ev.gains, in_axes=(None, 0, 0, None)))(model, train.origins,
                                                                    train.rotations, cost)
@@ -90,10 +134,12 @@ def main():
     return jnp.mean(m.tracking_error)
 
   scale = jnp.asarray(1.0, ctx.dtype)
-  c, t, _ = timed(jax.jit(rollout_loss), scale, reps=a.reps)
+  c, t, _ = timed(jax.jit(rollout_loss), scale, reps=reps)
   rows.append(("rollout only, forward", t, c, t / fwd))
-  c, t, _ = timed(jax.jit(jax.grad(rollout_loss)), scale, reps=a.reps)
+  say("row", rows[-1])
+  c, t, _ = timed(jax.jit(jax.grad(rollout_loss)), scale, reps=reps)
   rows.append(("rollout only, grad", t, c, t / fwd))
+  say("row", rows[-1])
 
   flip = dataclasses.replace(ev.env, checkpoint=not ev.env.checkpoint)
   ev2 = dataclasses.replace(ev, env=flip)
@@ -101,35 +147,13 @@ def main():
                            optimizer=config.tune.optimizer,
                            learning_rate=config.tune.learning_rate, n_devices=st.n_devices)
   try:
-    c, t, _ = timed(tuner2.value_and_grad, theta, model, train, reps=a.reps)
+    c, t, _ = timed(tuner2.value_and_grad, theta, model, train, reps=reps)
     rows.append((f"grad, checkpoint {'on' if flip.checkpoint else 'off'}", t, c, t / fwd))
   except Exception as e:  # noqa: BLE001  (out of memory without checkpointing: say so)
     rows.append((f"grad, checkpoint {'on' if flip.checkpoint else 'off'}: "
                  f"{type(e).__name__}", float("nan"), float("nan"), float("nan")))
 
-  first = tune.evaluate_at(st.tuner, theta, st.tuner.optimizer.init(theta), model, train)
-
-  class Guard:
-    def kick(self):
-      pass
-
-  t0 = time.perf_counter()
-  rec = tune.optimize(st.tuner, first, model, train, a.steps, guard=Guard())
-  per_step = (time.perf_counter() - t0) / max(a.steps, 1)
-  rows.append((f"tune step (mean of {a.steps})", per_step, float("nan"), per_step / fwd))
-
-  dev = jax.devices()[0]
-  print(f"device: {dev.platform} {dev.device_kind}; jax {jax.__version__}; "
-        f"dtype {config.experiment.dtype}; B = {b} rollouts x {len(st.times)} control steps x "
-        f"{ev.env.n_sub} physics steps ({n_phys} sequential); checkpoint "
-        f"{'on' if ev.env.checkpoint else 'off'}; setup {setup_s:.1f} s")
-  print(f"| what | s per call | compile + first call, s | / forward |")
-  print("|---|---|---|---|")
-  for name, t, c, ratio in rows:
-    print(f"| {name} | {t:.3f} | {c:.1f} | {ratio:.2f} |")
-  print(f"per physics step: forward {fwd / n_phys * 1e3:.3f} ms, grad {grad / n_phys * 1e3:.3f} "
-        f"ms; objective {rec['history'][0]:.4g} -> {rec['history'][-1]:.4g} over {a.steps} "
-        f"steps, {len(rec['rejected'])} rejected")
+  return rows
 
 
 if __name__ == "__main__":

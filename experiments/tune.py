@@ -251,8 +251,18 @@ class Step(NamedTuple):
   metrics: dict
 
 
+@jax.jit
+def _as_jit_output(x):
+  """x as a jitted function returns it (committed to its device). The first theta comes from
+  the host, later ones from `propose`; passed as they are, the two kinds are different cache
+  keys of the gradient program, which then compiles twice (measured on an H200: the first
+  step took 100 s more than the next)."""
+  return x
+
+
 def evaluate_at(tuner: Tuner, theta, opt_state, model, batch) -> Step:
   """The objective, its gradient and the rollouts' metrics at theta (blocks until done)."""
+  theta = _as_jit_output(theta)
   (value, m), grad = tuner.value_and_grad(theta, model, batch)
   value, grad, m = jax.block_until_ready((value, grad, m))
   n_failed = int(np.sum(~np.asarray(objective.counts(m))))
