@@ -95,6 +95,7 @@ class Tuner:
     evaluate: jitted `(cost (6, 6), model, batch) -> metrics dict of (B,)` (forward only).
     initial_poses: jitted `(model, batch) -> (B, nv)` initial joints (IK, forward only).
     optimizer: the optax transformation.
+    params_sharding: where theta lives (replicated over the rollouts' mesh), or None.
   """
 
   value_and_grad: object
@@ -102,6 +103,7 @@ class Tuner:
   evaluate: object
   initial_poses: object
   optimizer: object
+  params_sharding: object = None
 
 
 def _optimizer(name: str, learning_rate: float):
@@ -152,7 +154,8 @@ def make_tuner(ev: pipeline.Evaluator, *, parameterization: str, optimizer: str,
                                                            batch.rotations)
 
   return Tuner(value_and_grad=value_and_grad, propose=propose, evaluate=jit(metrics),
-               initial_poses=jit(poses), optimizer=opt)
+               initial_poses=jit(poses), optimizer=opt,
+               params_sharding=jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
 
 
 _TUNERS: dict = {}
@@ -223,6 +226,20 @@ def initial_params(config) -> tuple[np.ndarray, jax.Array]:
                                      jnp.dtype(config.experiment.dtype))
 
 
+def paired_improvement(j: np.ndarray, j_ref: np.ndarray, confidence: float = 0.95, *,
+                       n_boot: int = stats.N_BOOTSTRAP, seed: int = 0) -> dict:
+  """`1 - mean(j) / mean(j_ref)` over the same B rollouts (B,) each, with a paired
+  percentile-bootstrap interval (the rollouts resampled jointly, so the shared frames,
+  partners and noise cancel out of the spread)."""
+  j, j_ref = np.asarray(j, np.float64), np.asarray(j_ref, np.float64)
+  value = float(1.0 - j.mean() / j_ref.mean())
+  idx = np.random.default_rng(seed).integers(0, j.size, size=(n_boot, j.size))
+  boot = 1.0 - j[idx].mean(1) / j_ref[idx].mean(1)
+  lo, hi = np.quantile(boot, [(1 - confidence) / 2, (1 + confidence) / 2])
+  return {"value": value, "ci": [float(lo), float(hi)], "n": int(j.size),
+          "method": "paired percentile bootstrap"}
+
+
 def batch_report(m: dict, scoring: objective.Objective, confidence: float = 0.95) -> dict:
   """A batch's objective (mean over every rollout, with a bootstrap interval), its terms
   (means over the rollouts that count), the failure count, and the metrics' means."""
@@ -251,18 +268,13 @@ class Step(NamedTuple):
   metrics: dict
 
 
-@jax.jit
-def _as_jit_output(x):
-  """x as a jitted function returns it (committed to its device). The first theta comes from
-  the host, later ones from `propose`; passed as they are, the two kinds are different cache
-  keys of the gradient program, which then compiles twice (measured on an H200: the first
-  step took 100 s more than the next)."""
-  return x
-
-
 def evaluate_at(tuner: Tuner, theta, opt_state, model, batch) -> Step:
   """The objective, its gradient and the rollouts' metrics at theta (blocks until done)."""
-  theta = _as_jit_output(theta)
+  if tuner.params_sharding is not None:
+    # theta where the optimizer's steps leave it (replicated on the rollouts' mesh): a
+    # host-made theta is another cache key of the gradient program, which then compiled
+    # twice (on an H200 the first step took 53 s more than the next; `jax_explain_cache_misses`)
+    theta = jax.device_put(theta, tuner.params_sharding)
   (value, m), grad = tuner.value_and_grad(theta, model, batch)
   value, grad, m = jax.block_until_ready((value, grad, m))
   n_failed = int(np.sum(~np.asarray(objective.counts(m))))
@@ -310,6 +322,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   st = setup(ctx, progress)
   scoring = st.evaluator.scoring
   _, theta = initial_params(config)
+  theta = jax.device_put(theta, st.tuner.params_sharding)  # (the optimizer state's too)
   with watchdog.Watchdog(tu.step_timeout, "tune") as guard:
     with progress.stage("gradient at the initial R (compile and run)"):
       t0 = time.perf_counter()
@@ -323,11 +336,15 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
                   "initial": cost_from_params(theta, tu.parameterization),
                   "paper": PAPER_R * jnp.eye(6, dtype=dtype)}
     candidates.update({f"grid_r={r:g}": r * jnp.eye(6, dtype=dtype) for r in tu.grid_r})
-    report = {}
+    report, heldout_j = {}, {}
     with progress.bar("evaluate R (train + held-out)", len(candidates)) as bar:
       for name, cost in candidates.items():
-        report[name] = {part: batch_report(st.tuner.evaluate(cost, st.model, b), scoring)
-                        for part, b in (("train", st.train), ("heldout", st.heldout))}
+        report[name] = {}
+        for part, b in (("train", st.train), ("heldout", st.heldout)):
+          m = st.tuner.evaluate(cost, st.model, b)
+          report[name][part] = batch_report(m, scoring)
+          if part == "heldout":
+            heldout_j[name] = np.asarray(m["objective"], np.float64)
         guard.kick()
         bar.update(1, info=name)
   grid = {k: v for k, v in report.items() if k.startswith("grid_")}
@@ -355,8 +372,10 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
       "grid_best": grid_best,
       "heldout_objective_grid_best": (report[grid_best]["heldout"]["objective"]
                                       if grid_best else float("nan")),
-      "heldout_improvement_over_paper_r": 1.0 - (report["tuned"]["heldout"]["objective"]
-                                                 / report["paper"]["heldout"]["objective"]),
+      "heldout_improvement_over_paper_r": paired_improvement(heldout_j["tuned"],
+                                                             heldout_j["paper"]),
+      "heldout_improvement_of_grid_best_over_paper_r": (
+          paired_improvement(heldout_j[grid_best], heldout_j["paper"]) if grid_best else {}),
       "heldout_failed": n_heldout_failed,
       "tuned_r_diagonal": tuned_diag.tolist(),
       "tuned_r": np.asarray(cost_tuned, np.float64).tolist(),

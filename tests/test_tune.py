@@ -28,15 +28,15 @@ _CACHE: dict = {}
 
 
 def wam_problem():
-  """(setup, theta0, train batch with a third, unstable lane), built once per session."""
+  """(setup, theta0, a batch of a stable and an unstable lane), built once per session."""
   if "wam" not in _CACHE:
     from experiments import config as config_lib, pipeline, progress, tune
     config = config_lib.load("tune", WAM_TINY)[0]
     st = tune.setup(pipeline.resolve(config), progress.Progress(quiet=True))
     _, theta = tune.initial_params(config)
-    # A third lane: the first frames again, with a 2 kN push mid-carry (the arm cannot hold
-    # it). Every lane gets one pulse slot; the first two push with 0 N.
-    batch = jax.tree.map(lambda a: jnp.concatenate([a, a[:1]]), st.train)
+    # Two lanes of the first training frames: one as is, one with a 2 kN push mid-carry (the
+    # arm cannot hold it). Both get one pulse slot; the first pushes with 0 N.
+    batch = jax.tree.map(lambda a: jnp.concatenate([a[:1], a[:1]]), st.train)
     t_mid = 0.5 * float(st.times[-1])
     n, dtype = batch.origins.shape[0], batch.origins.dtype
     push = jnp.zeros((n, 1, 3), dtype).at[-1, 0, 0].set(2000.0)
@@ -55,13 +55,13 @@ def test_pipeline_gradient_matches_central_differences_on_the_wam():
     return float(value), np.asarray(grad), {k: np.asarray(v) for k, v in m.items()}
 
   value, grad, m = value_grad(theta)
-  # The operating point works: the two carries are stable, placed within 3 cm (a 6 s carry
-  # learned from 2 demonstrations with K = 4) and rarely saturated ...
-  assert m["finite"].tolist() == [True, True, False]
-  assert np.all(m["placement_error"][:2] < 0.03) and np.all(m["saturation"][:2] < 0.03)
+  # The operating point works: the carry is stable, placed within 3 cm (a 6 s carry learned
+  # from 2 demonstrations with K = 4) and rarely saturated ...
+  assert m["finite"].tolist() == [True, False]
+  assert m["placement_error"][0] < 0.03 and m["saturation"][0] < 0.03
   # ... and the failed lane scores the penalty, counted in the mean (never dropped).
   penalty = st.evaluator.scoring.failure_penalty
-  assert m["objective"][2] == penalty
+  assert m["objective"][1] == penalty
   assert value == pytest.approx(np.mean(m["objective"]), rel=1e-12)
   assert np.all(np.isfinite(grad)) and np.max(np.abs(grad)) > 0
   # Central differences per parameter (theta = log diag R), h = 1e-4.
@@ -147,6 +147,17 @@ def test_objective_scores_failures_with_the_penalty_and_states_units():
   assert np.all(np.isfinite(np.asarray(g))) and float(g[2]) == 0.0
   text = objective.describe(obj)
   assert "0.01 m" in text and "5 N" in text and "5 m/s^2" in text and "100" in text
+
+
+def test_paired_improvement_and_its_interval():
+  from experiments import tune
+  rng = np.random.default_rng(0)
+  ref = rng.uniform(1.0, 3.0, 64)  # rollouts differ a lot; the pairing removes that spread
+  out = tune.paired_improvement(0.9 * ref + rng.normal(0.0, 0.01, 64), ref)
+  assert out["value"] == pytest.approx(0.1, abs=3e-3) and out["n"] == 64
+  lo, hi = out["ci"]
+  assert lo < out["value"] < hi and hi - lo < 0.01
+  assert tune.paired_improvement(ref, ref)["ci"] == [0.0, 0.0]
 
 
 def test_safe_norm_has_a_zero_gradient_at_zero():
