@@ -447,7 +447,7 @@ def test_all_zero_covariance_is_rejected():
 
 @pytest.mark.parametrize("dtype, tol", [(jnp.float64, 1e-9), (jnp.float32, 3e-5)])
 def test_infinite_path_solver_equals_per_step_reference(dtype, tol):
-  """The default "infinite" solver for one R (Newton warm-started along t, care_path) against
+  """The fast "infinite" solver for one R (Newton warm-started along t, care_path) against
   the paper's per-step solves (`care_solver="per_step"`) on a smooth trajectory with the
   default passive coupling and a floor: every gain and feedforward agrees to `tol` relative
   to its largest entry."""
@@ -458,7 +458,7 @@ def test_infinite_path_solver_equals_per_step_reference(dtype, tol):
   ref = np.cumsum(rng.normal(size=(T, 9)) * 0.01, axis=0)
   args = [jnp.asarray(x, dtype) for x in (ref, cov, 0.01 * np.eye(6))]
   fn = jax.jit(gains.impedance_gains, static_argnames=("care_solver",))
-  fast = fn(*args, dt=DT, cov_floor=(1e-4, 1e-3, 0.25))
+  fast = fn(*args, dt=DT, cov_floor=(1e-4, 1e-3, 0.25), care_solver="path")
   slow = fn(*args, dt=DT, cov_floor=(1e-4, 1e-3, 0.25), care_solver="per_step")
   assert bool(jnp.all(fast.converged)) and bool(jnp.all(slow.converged))
   for name in ("stiffness", "damping", "force_gain", "human_gain", "feedforward", "riccati"):
