@@ -228,16 +228,15 @@ def initial_params(config) -> tuple[np.ndarray, jax.Array]:
 
 def paired_improvement(j: np.ndarray, j_ref: np.ndarray, confidence: float = 0.95, *,
                        n_boot: int = stats.N_BOOTSTRAP, seed: int = 0) -> dict:
-  """`1 - mean(j) / mean(j_ref)` over the same B rollouts (B,) each, with a paired
-  percentile-bootstrap interval (the rollouts resampled jointly, so the shared frames,
+  """`1 - mean(j) / mean(j_ref)` over the same B rollouts (B,) each (`value`), with a paired
+  percentile-bootstrap interval (`ci_lo`, `ci_hi`) (the rollouts resampled jointly, so the shared frames,
   partners and noise cancel out of the spread)."""
   j, j_ref = np.asarray(j, np.float64), np.asarray(j_ref, np.float64)
   value = float(1.0 - j.mean() / j_ref.mean())
   idx = np.random.default_rng(seed).integers(0, j.size, size=(n_boot, j.size))
   boot = 1.0 - j[idx].mean(1) / j_ref[idx].mean(1)
   lo, hi = np.quantile(boot, [(1 - confidence) / 2, (1 + confidence) / 2])
-  return {"value": value, "ci": [float(lo), float(hi)], "n": int(j.size),
-          "method": "paired percentile bootstrap"}
+  return {"value": value, "ci_lo": float(lo), "ci_hi": float(hi), "n": int(j.size)}
 
 
 def batch_report(m: dict, scoring: objective.Objective, confidence: float = 0.95) -> dict:

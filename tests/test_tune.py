@@ -155,9 +155,10 @@ def test_paired_improvement_and_its_interval():
   ref = rng.uniform(1.0, 3.0, 64)  # rollouts differ a lot; the pairing removes that spread
   out = tune.paired_improvement(0.9 * ref + rng.normal(0.0, 0.01, 64), ref)
   assert out["value"] == pytest.approx(0.1, abs=3e-3) and out["n"] == 64
-  lo, hi = out["ci"]
+  lo, hi = out["ci_lo"], out["ci_hi"]
   assert lo < out["value"] < hi and hi - lo < 0.01
-  assert tune.paired_improvement(ref, ref)["ci"] == [0.0, 0.0]
+  same = tune.paired_improvement(ref, ref)
+  assert same["value"] == same["ci_lo"] == same["ci_hi"] == 0.0
 
 
 def test_safe_norm_has_a_zero_gradient_at_zero():
