@@ -14,8 +14,10 @@ The workaround (`tpgmm_jax/_xla_cpu.py`): a larger pool, `PJRT_NPROC` (the CPU c
 thread count) set to max(8, 4 x cores) before jax starts, leaves threads free to run the
 pieces. A tuning run also has a watchdog (`tune.step_timeout`).
 
-Run: `python benchmarks/repro_lapack_deadlock.py --threads 2` (the deadlock: the child is
-stopped after `--timeout` s and reported as hung) and without `--threads` (the workaround).
+Run: `python benchmarks/repro_lapack_deadlock.py --threads 2` (the 2-thread pool: a hung
+child is stopped after `--timeout` s and reported) and without `--threads` (the
+workaround). The hang is intermittent: it hung the test once (the trace above) and two other
+benchmarks, while one run of this script with `--threads 2` finished its 4 calls.
 Each run is a child process (the pool size is fixed when jax starts); it evaluates the value
 and gradient of tests/test_tune.py's tiny WAM problem `--calls` times.
 """
