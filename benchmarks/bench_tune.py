@@ -110,17 +110,18 @@ def parts(ev, model, train, ctx, config, st, theta, cost, fwd, reps):
   """Rows: the gains alone, the rollouts alone (gains fixed), the other checkpointing."""
   rows = []
 
+  def forward_and_grad(name, fn, x):
+    for what, f in (("forward", fn), ("grad", jax.grad(fn))):
+      c, t, _ = timed(jax.jit(f), x, reps=reps)
+      rows.append((f"{name}, {what}", t, c, t / fwd))
+      say("row", rows[-1])
+
   def gains_sum(cost):
     g = jax.vmap(ev.gains, in_axes=(None, 0, 0, None))(model, train.origins, train.rotations,
                                                        cost)
     return jnp.sum(g.stiffness) + jnp.sum(g.damping) + jnp.sum(g.force_gain)
 
-  c, t, _ = timed(jax.jit(gains_sum), cost, reps=reps)
-  rows.append(("gains only, forward", t, c, t / fwd))
-  say("row", rows[-1])
-  c, t, _ = timed(jax.jit(jax.grad(gains_sum)), cost, reps=reps)
-  rows.append(("gains only, grad", t, c, t / fwd))
-  say("row", rows[-1])
+  forward_and_grad("gains only", gains_sum, cost)
 
   gains = jax.jit(jax.vmap(ev.gains, in_axes=(None, 0, 0, None)))(model, train.origins,
                                                                    train.rotations, cost)
@@ -133,13 +134,7 @@ def parts(ev, model, train, ctx, config, st, theta, cost, fwd, reps):
     m = jax.vmap(one)(g, tasks, train.humans, train.keys, train.q0)
     return jnp.mean(m.tracking_error)
 
-  scale = jnp.asarray(1.0, ctx.dtype)
-  c, t, _ = timed(jax.jit(rollout_loss), scale, reps=reps)
-  rows.append(("rollout only, forward", t, c, t / fwd))
-  say("row", rows[-1])
-  c, t, _ = timed(jax.jit(jax.grad(rollout_loss)), scale, reps=reps)
-  rows.append(("rollout only, grad", t, c, t / fwd))
-  say("row", rows[-1])
+  forward_and_grad("rollout only", rollout_loss, jnp.asarray(1.0, ctx.dtype))
 
   flip = dataclasses.replace(ev.env, checkpoint=not ev.env.checkpoint)
   ev2 = dataclasses.replace(ev, env=flip)

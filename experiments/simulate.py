@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import sims
-from sims import links
+from sims import lanes, links
 from experiments.config import Config, ConfigError
 
 
@@ -88,13 +88,6 @@ def humans(config: Config, key: jax.Array, n_new: int, duration: float, dtype, h
   return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), sampled, stacked), axes
 
 
-def pulse_profile(human, times: np.ndarray) -> np.ndarray:
-  """(T, 3) the pulses of one partner (`sims.human.pulse_force`) at `times` (T,), N."""
-  t = np.asarray(times, np.float64)[:, None]
-  on = (t >= np.asarray(human.pulse_start)) & (t < np.asarray(human.pulse_end))
-  return on.astype(np.float64) @ np.asarray(human.pulse_force, np.float64)
-
-
 def run(config: Config, env: sims.Env, origins, rotations, times, gains, key) -> SimResult:
   """Rollouts on `env` for frames (1 + B, 2, 3) / (1 + B, 2, 3, 3) (index 0: nominal) and
   gains with the same leading axis; see the module docstring."""
@@ -128,29 +121,8 @@ def run(config: Config, env: sims.Env, origins, rotations, times, gains, key) ->
   except ValueError as e:
     raise ConfigError(f"rollout: {e}") from None
   traj = jax.tree.map(np.asarray, res.traj)
-  metrics = jax.tree.map(lambda v: np.asarray(v)[:n_new], res.metrics)
-  ref = np.asarray(g.reference)
-  track = np.linalg.norm(traj.x - ref[..., :3], axis=-1)
-  nominal = jax.tree.map(lambda a: a[n_new], traj)
-  t = np.asarray(traj.time[0])
-  dev, pulse, force, pos = {}, {}, {}, {}
-  for i, a in enumerate(axes):
-    lane_i = n_new + 1 + i
-    pushed = jax.tree.map(lambda arr: arr[lane_i], traj)
-    dev[a], force[a], pos[a] = pushed.x - nominal.x, pushed.f_human, pushed.x
-    pulse[a] = pulse_profile(jax.tree.map(lambda v: np.asarray(v)[lane_i], human), t)
-  push_dev = {}
-  for i, a in enumerate(axes):
-    first = n_base + i * n_push
-    frames = traj.x[first:first + n_push] - traj.x[:n_push]
-    push_dev[a] = np.concatenate([dev[a][None], frames])
-  n_sample = min(config.record.n_sample, n_new)
-  return SimResult(times=t, positions=traj.x[:n_new], metrics=metrics,
-                   per_step={"tracking_error": track[:n_new]}, nominal=nominal,
-                   deviations=dev, pulses=pulse, push_forces=force, push_positions=pos,
-                   joints=traj.q[:n_sample],
-                   humans=jax.tree.map(lambda a: np.asarray(a)[:n_new], human),
-                   push_deviations=push_dev)
+  return SimResult(**lanes.views(traj, res.metrics, g.reference, human, n_new=n_new,
+                                 axes=axes, n_push=n_push, n_sample=config.record.n_sample))
 
 
 def _run_planar(config: Config, env, origins, rotations, gains, key) -> SimResult:

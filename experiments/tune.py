@@ -288,10 +288,10 @@ def _acceptable(cand: Step, cur: Step) -> bool:
 def optimize(tuner: Tuner, cur: Step, model, train: Batch, steps: int, *, guard, bar=None
              ) -> dict:
   """`steps` trust-region steps from the evaluated `cur` (module docstring); returns the
-  run's record: the first and last accepted Steps, objective and failure histories (steps +
-  1 entries, [0] = cur's), the rejected steps and the seconds per step."""
+  run's record: the last accepted Step, objective and failure histories (steps + 1 entries,
+  [0] = cur's), the rejected steps and the seconds per step."""
   history, n_failed, seconds = [cur.value], [cur.n_failed], []
-  rejected, scale, first = [], 1.0, cur
+  rejected, scale = [], 1.0
   for k in range(steps):
     t0 = time.perf_counter()
     theta_c, state_c = tuner.propose(cur.theta, cur.opt_state, cur.grad, cur.value,
@@ -310,7 +310,7 @@ def optimize(tuner: Tuner, cur: Step, model, train: Batch, steps: int, *, guard,
     n_failed.append(cur.n_failed)
     if bar is not None:
       bar.update(1, info=f"J {cur.value:.4g}{note}")
-  return {"first": first, "last": cur, "history": history, "n_failed": n_failed,
+  return {"last": cur, "history": history, "n_failed": n_failed,
           "rejected": rejected, "seconds": seconds}
 
 

@@ -29,6 +29,7 @@ import numpy as np
 from mujoco import mjx
 
 from sims import control, human as human_lib
+from sims.rollout import Metrics, RolloutResult as Result, Trajectory  # noqa: F401
 from sims.rollout import check_gains as _check_gains
 from tpgmm_jax import ImpedanceGains, _validate
 
@@ -126,48 +127,6 @@ def rot2(angle) -> jax.Array:
   """(..., 2, 2) planar rotations by `angle` (...,) rad."""
   c, s = jnp.cos(angle), jnp.sin(angle)
   return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
-
-
-class Trajectory(NamedTuple):
-  """At the start of each control step, the fields of `sims.Trajectory` (a drop-in):
-  time (T,) s; x, xd (T, 2); f (T, 2) the sensed force; f_raw (T, 2) the same (an ideal
-  sensor, no tare); q (T, 2) the slide joints (= x); tau (T, 2) N the clipped actuator
-  forces; u (T, 2) the commanded acceleration; f_human (T, 2) the partner's force."""
-
-  time: jax.Array
-  x: jax.Array
-  xd: jax.Array
-  f: jax.Array
-  f_raw: jax.Array
-  q: jax.Array
-  tau: jax.Array
-  u: jax.Array
-  f_human: jax.Array
-
-
-class Metrics(NamedTuple):
-  """The fields of `sims.Metrics` (a drop-in): placement_error, reference_miss,
-  release_tracking () m at the release; tracking_error () m RMS |x - xbar|; robot_effort
-  () int |u|^2 dt; human_effort () int |f_h|^2 dt; peak_force () N; saturation () fraction of
-  physics steps at the force limit; ik_error () 0 and ik_ok () True (the start needs no IK:
-  the joints are the position); finite () bool."""
-
-  placement_error: jax.Array
-  reference_miss: jax.Array
-  release_tracking: jax.Array
-  tracking_error: jax.Array
-  robot_effort: jax.Array
-  human_effort: jax.Array
-  peak_force: jax.Array
-  saturation: jax.Array
-  ik_error: jax.Array
-  ik_ok: jax.Array
-  finite: jax.Array
-
-
-class Result(NamedTuple):
-  traj: Trajectory
-  metrics: Metrics
 
 
 class _Carry(NamedTuple):

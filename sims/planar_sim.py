@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import tpgmm_jax as tg
-from sims import human as human_lib, planar
+from sims import human as human_lib, lanes, planar
 from tpgmm_jax.frames import task_frames
 
 
@@ -163,27 +163,8 @@ def simulate(env: planar.PlanarEnv, origins, rotations, gains, key: jax.Array, *
   keys = jnp.concatenate([keys] + [keys[:n_push]] * len(axes))
   res = planar.rollout_batch(env, g, task, human, keys, compiler_options=compiler_options)
   traj = jax.tree.map(np.asarray, res.traj)
-  metrics = jax.tree.map(lambda v: np.asarray(v)[:n_new], res.metrics)
-  track = np.linalg.norm(traj.x - np.asarray(g.reference)[..., :2], axis=-1)
-  nominal = jax.tree.map(lambda a: a[n_new], traj)
-  t = np.asarray(traj.time[0])
-  dev, pulse, force, pos = {}, {}, {}, {}
-  for i, a in enumerate(axes):
-    li = n_new + 1 + i
-    pushed = jax.tree.map(lambda arr: arr[li], traj)
-    dev[a], force[a], pos[a] = pushed.x - nominal.x, pushed.f_human, pushed.x
-    on = (t[:, None] >= np.asarray(human.pulse_start[li])) & (
-        t[:, None] < np.asarray(human.pulse_end[li]))
-    pulse[a] = on.astype(np.float64) @ np.asarray(human.pulse_force[li], np.float64)
-  push_dev = {a: np.concatenate([dev[a][None], traj.x[n_base + i * n_push:
-                                                     n_base + (i + 1) * n_push]
-                                 - traj.x[:n_push]]) for i, a in enumerate(axes)}
-  return dict(times=t, positions=traj.x[:n_new], metrics=metrics,
-              per_step={"tracking_error": track[:n_new]}, nominal=nominal, deviations=dev,
-              pulses=pulse, push_forces=force, push_positions=pos,
-              joints=traj.q[:min(n_sample, n_new)],
-              humans=jax.tree.map(lambda a: np.asarray(a)[:n_new], human),
-              push_deviations=push_dev)
+  return lanes.views(traj, res.metrics, g.reference, human, n_new=n_new, axes=axes,
+                     n_push=n_push, n_sample=n_sample)
 
 
 def to_world(x: np.ndarray) -> np.ndarray:

@@ -103,18 +103,19 @@ def test_csv_has_one_row_per_grid_point_with_finite_intervals():
       mean, lo, hi = (float(r[f"{m}_{s}"]) for s in ("mean", "ci_lo", "ci_hi"))
       assert all(math.isfinite(v) for v in (mean, lo, hi)), (m, r)
       assert 0 <= lo <= mean <= hi  # non-negative metrics: never a negative bound
-    # J is linear in the efforts and quadratic in the errors; over the rollouts that count
-    # (all of them where none failed), its mean minus the effort terms is
-    # mean((e_p / s_p)^2) + mean((e_t / s_t)^2) >= the same of the means (Jensen).
-    if n_ok == 5:
-      o = metrics["objective"]
-      wh = 1 / (o["duration"] * o["force_scale"] ** 2)
-      wr = 1 / (o["duration"] * o["accel_scale"] ** 2)
-      rest = (float(r["objective_mean"]) - wh * float(r["human_effort_mean"])
-              - wr * float(r["robot_effort_mean"]))
-      jensen = ((float(r["placement_error_mean"]) / o["placement_scale"]) ** 2
-                + (float(r["tracking_error_mean"]) / o["tracking_scale"]) ** 2)
-      assert rest >= jensen * (1 - 1e-4) - 1e-6 * abs(float(r["objective_mean"]))
+    # J's mean is over every rollout, a failed one scoring the penalty; the mean over those
+    # that count follows. There J is linear in the efforts and quadratic in the errors, so
+    # its mean minus the effort terms is mean((e_p / s_p)^2) + mean((e_t / s_t)^2) >= the
+    # same of the means (Jensen).
+    o = metrics["objective"]
+    n_fail = 5 - n_ok
+    j_ok = (5 * float(r["objective_mean"]) - n_fail * o["failure_penalty"]) / n_ok
+    wh = 1 / (o["duration"] * o["force_scale"] ** 2)
+    wr = 1 / (o["duration"] * o["accel_scale"] ** 2)
+    rest = j_ok - wh * float(r["human_effort_mean"]) - wr * float(r["robot_effort_mean"])
+    jensen = ((float(r["placement_error_mean"]) / o["placement_scale"]) ** 2
+              + (float(r["tracking_error_mean"]) / o["tracking_scale"]) ** 2)
+    assert rest >= jensen * (1 - 1e-4) - 1e-6 * abs(j_ok)
   # BIC per K, shared by the rows of that K.
   assert set(metrics["bic"]) == {"2", "3"}
   assert float(rows[0]["bic"]) == pytest.approx(metrics["bic"]["2"])

@@ -54,22 +54,6 @@ from tpgmm_jax import care
 from tpgmm_jax.care import mm, sym
 
 
-class CarePathResult(NamedTuple):
-  """Eq. (21) solved at T steps.
-
-  Attributes:
-    S: (T, n, n) stabilizing solutions.
-    residual: (T,) relative residuals (as `care.CareResult.residual`).
-    converged: (T,) bool, see the module docstring.
-    iterations: (T,) int32 Newton updates per step (sign steps of the full solve at t = 0).
-  """
-
-  S: jax.Array
-  residual: jax.Array
-  converged: jax.Array
-  iterations: jax.Array
-
-
 def default_newton_tol(dtype) -> float:
   """The Newton stopping threshold on `|E|_F / |S|_F`: 1e-11 (float64), 1e-5 (float32)."""
   return 1e-11 if jnp.finfo(dtype).bits >= 64 else 1e-5
@@ -203,7 +187,7 @@ def _solve_path(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine):
   s0 = first.S
   start = _StepCarry(s1=s0, s2=s0)
   _, (s, res, ok, k) = jax.lax.scan(step, start, q[1:])
-  return CarePathResult(
+  return care.CareResult(
       S=jnp.concatenate([s0[None], s], axis=0),
       residual=jnp.concatenate([first.residual[None], res]),
       converged=jnp.concatenate([first.converged[None], ok]),
@@ -238,7 +222,7 @@ _care_path.defvjp(_care_path_fwd, _care_path_bwd)
 
 def solve_care_path(a, b, q, r, *, max_newton: int = 24, newton_tol: float | None = None,
                     rtol: float | None = None, max_iter: int = 40,
-                    refine: int = 1) -> CarePathResult:
+                    refine: int = 1) -> care.CareResult:
   """Solves Eq. (21) at every step of a trajectory, warm-starting Newton from the last step.
 
   Args:
@@ -253,7 +237,9 @@ def solve_care_path(a, b, q, r, *, max_newton: int = 24, newton_tol: float | Non
     max_iter, refine: budgets of the full solve at t = 0 (`care.solve_care_result`).
 
   Returns:
-    CarePathResult (S (T, n, n), residual (T,), converged (T,), iterations (T,)).
+    `care.CareResult` with a T axis, as the vmapped per-step solves return: S (T, n, n),
+    residual (T,), converged (T,) (module docstring), iterations (T,) int32 Newton updates
+    per step (sign steps of the full solve at t = 0).
 
   Raises:
     ValueError: bad shapes, non-finite (concrete) values, asymmetric Q, non-SPD R, bad
