@@ -95,11 +95,11 @@ def describe_keys() -> list[str]:
   lines = []
   for section in dataclasses.fields(config_lib.Config):
     cls = section.default.__class__
-    hints = config_lib._section_types(cls)
+    hints = config_lib.section_types(cls)
     lines.append(f"[{section.name}]")
     for f in dataclasses.fields(cls):
-      default = config_lib._toml_value(f.default)
-      kind = config_lib._type_name(hints[f.name])
+      default = config_lib.toml_value(f.default)
+      kind = config_lib.type_name(hints[f.name])
       lines.append(f"  {section.name}.{f.name} = {default}  ({kind}) {f.metadata['doc']}")
   return lines
 
