@@ -1,16 +1,12 @@
-"""What a run reports: metrics to JSON, the printed summary (with units), the failure verdict.
+"""What a run reports: metrics to JSON, the printed summary (with units).
 
-A run whose rollouts are mostly unstable (`UNSTABLE_FRACTION` or more of them not finite)
-has `failed(metrics)` say so; the command line prints it prominently and exits non-zero
-(`EXIT_UNSTABLE`) unless `--allow-unstable`.
+Whether a run failed is the verdict's (`experiments.verdict`: the `[verdict]` bounds, stored
+in `metrics["verdict"]`); the summary's first line says so when it did.
 """
 
 import math
 
 import numpy as np
-
-UNSTABLE_FRACTION = 0.5
-EXIT_UNSTABLE = 3
 
 # Units of the reported figures, by metric name (a per-rollout metric or a summary key).
 UNITS = {
@@ -54,16 +50,17 @@ def _label(key: str) -> str:
 
 
 def failed(metrics: dict) -> str | None:
-  """A one-line verdict when most rollouts went unstable; None otherwise."""
-  bad = metrics.get("rollouts_not_finite")
-  total = metrics.get("n_rollouts_total", metrics.get("n_rollouts"))
-  if not isinstance(bad, int) or not isinstance(total, int) or total <= 0:
+  """One line when the run's verdict (`metrics["verdict"]`, `experiments.verdict.judge`)
+  failed: how many bounds it breaches and the first; None when it passed or has none."""
+  verdict = metrics.get("verdict")
+  if not isinstance(verdict, dict) or verdict.get("passed", True):
     return None
-  if bad / total < UNSTABLE_FRACTION:
-    return None
-  return (f"{bad} of {total} rollouts went unstable ({100 * bad / total:.0f} %): the "
-          f"learned controller does not work on this config; its metrics cover the "
-          f"{total - bad} stable rollouts only")
+  lines = verdict.get("failed") or []
+  if "points" in verdict:
+    return (f"every one of the {verdict['points']} grid points is outside the physical "
+            f"bounds ([verdict]), e.g. {lines[0] if lines else '?'}")
+  more = f" (and {len(lines) - 1} more bound(s))" if len(lines) > 1 else ""
+  return f"outside the physical bounds ([verdict]): {lines[0] if lines else '?'}{more}"
 
 
 def compliance_lines(metrics: dict) -> list[str]:

@@ -133,11 +133,26 @@ def test_sweep_verdict_is_per_point_and_fails_only_when_every_point_does(tmp_pat
       "verdict.max_unstable_fraction = 0.05 (10x the bound)"]
 
 
-def test_failed_verdict_for_reproductions_and_sweeps():
-  assert report.failed({"rollouts_not_finite": 1, "n_rollouts": 2}).startswith("1 of 2")
-  assert report.failed({"rollouts_not_finite": 15, "n_rollouts_total": 32}) is None
-  assert report.failed({"rollouts_not_finite": 16, "n_rollouts_total": 32}).startswith("16 of 32")
-  assert report.failed({"objective_history": [1.0]}) is None  # no rollout counts: no verdict
+def test_summary_says_failed_from_the_verdict_not_half_non_finite():
+  """The summary's `!! FAILED` line is the verdict's: 1 unstable rollout of 8 fails the 5 %
+  bound (the old rule, half non-finite, passed it); a sweep fails only when every point
+  does."""
+  bounds = config_lib.VerdictConfig()
+  m = {"kind": "quickstart", "n_rollouts": 8, "rollouts_not_finite": 1}
+  m["verdict"] = verdict.judge(m, bounds)
+  assert report.failed(m).startswith("outside the physical bounds ([verdict]): 1 of 8")
+  assert "!! FAILED: outside the physical bounds" in report.summary("x", None, m)
+  ok = {"kind": "quickstart", "n_rollouts": 8, "rollouts_not_finite": 0}
+  ok["verdict"] = verdict.judge(ok, bounds)
+  assert report.failed(ok) is None and "FAILED" not in report.summary("x", None, ok)
+  assert report.failed({"rollouts_not_finite": 16, "n_rollouts": 32}) is None  # no verdict
+  rows = [{"grid_index": i, "n_rollouts": 4, "n_not_finite": n, "n_valid": 4 - n}
+          for i, n in enumerate((4, 0))]
+  sweep = {"grid": rows, "verdict": verdict.judge({"grid": rows}, bounds)}
+  assert report.failed(sweep) is None  # one point of two passes
+  rows[1]["n_not_finite"], rows[1]["n_valid"] = 4, 0
+  sweep["verdict"] = verdict.judge({"grid": rows}, bounds)
+  assert report.failed(sweep).startswith("every one of the 2 grid points")
 
 
 def test_summary_gives_units():
