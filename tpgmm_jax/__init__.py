@@ -22,7 +22,10 @@ from tpgmm_jax.selection import bic, n_parameters
 from tpgmm_jax.care import CareResult, count_failed, solve_care, solve_care_result
 from tpgmm_jax.dare import solve_dare, solve_dare_result
 from tpgmm_jax.gains import (
-    impedance_gains, precision_from_covariance, r_from_cholesky, r_from_log_diag)
+    feedforward_term, impedance_gains)
+from tpgmm_jax.cost import (
+    bernstein_basis, precision_from_covariance, r_blockdiag, r_from_cholesky, r_from_log_diag,
+    r_from_time_basis, state_weight)
 from tpgmm_jax.reproduction import (
     Reproduction, TimeReference, felt_mass, reproduce, smooth_positions, time_reference)
 from tpgmm_jax.lqr import LqrSolution, riccati_ode, tracking_recursion

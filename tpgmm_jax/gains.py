@@ -1,77 +1,34 @@
 """The paper's optimal impedance gains along a trajectory (Section V, Eqs. (17)-(22)).
 
-From the GMR output (desired state `zetabar_t`, covariance `Sigmahat_t`, Eqs. (14)-(15)) and the
-input weight `R_t`: `Q_t = Sigmahat_t^{-1}` (Eq. (18)), the Riccati solution `S_t`, the full
-gain `K_t = R_t^{-1} B^T S_t` split into the robot's `[K^P, K^V, K^F]` (first d rows,
-Eq. (20), Eq. (5)) and the simulated human's gain (last d rows, Eq. (19) second block), and the
-feedforward term for a moving reference.
+From the reference `zetabar_t`, GMR's covariance `Sigmahat_t` (Eqs. (14)-(15)) and `R_t`:
+`Q_t = Sigmahat_t^{-1}` (Eq. (18), `tpgmm_jax.cost.state_weight`), the Riccati solution
+`S_t`, the gain `K_t = R_t^{-1} B^T S_t` split into the robot's `[K^P, K^V, K^F]` (first d
+rows, Eqs. (5), (20)) and the simulated human's (last d rows, Eq. (19)), and the
+feedforward of a moving reference (Eq. (22)).
 
-Covariance floor (`cov_floor`, `floor_covariance`): where the demonstrations are noise-free
-the GMR covariance is only the EM regularizer and `Q = Sigmahat^{-1}` is unbounded; adding the
-sensors' variance per block (position, velocity, force) bounds Q by `diag(1 / floor)` and so
-bounds the Riccati solution, hence every gain, by the one of that Q (the CARE solution is
-monotone in Q).
+Eq. (22) (its signs are garbled in the paper): with `e = zeta - zetabar`,
+`e' = A e + B nu + c`, `c = A zetabar - zetabar'` and the value `e^T S e - 2 d^T e`,
+stationarity gives `(A - G S)^T d = S c`, `G = B R^{-1} B^T`, and
+`nu = R^{-1} B^T (-S e + d)` (`feedforward_term`; tests/test_gains.py checks the sign on
+the closed loop). For a consistent reference (`xdbar = xbar'`, `tg.time_reference`)
+`c = [0; fbar - xdbar'; -fbar']`: the robot supplies the reference acceleration minus the
+expected force.
 
-Force coupling (`coupling`). Eq. (18) inverts the whole GMR covariance, so the
-correlations the demonstrations show between force and motion (0.8-0.9 from five
-demonstrations) become cross terms of Q, and the Riccati gain honours them by moving x
-against the measured force: K^F reaches 3-9, where K^F > I means the robot pushes back
-harder than it is pushed. Eq. (16) says u cannot change f (`f' = v`), so that reverses the
-causality that produced the data; against a partner of stiffness k_h the coupled stiffness
-`sym(K^P + k_h (I - K^F))` turns negative (statically unstable). Two modes:
-  "passive" (default): the (x, xd)-f cross-covariance is dropped before `Q = Sigmahat^{-1}`
-    (the force's own variance and the kinematics' stay as learned), and the symmetric part
-    of K^F is bounded by `force_gain_bound` (1: the force feedback may cancel the partner's
-    push, never reverse it), by scaling K^F down where the bound is exceeded. So
-    `sym(I - K^F) >= 0` at every step: the force port adds no stiffness of its own sign.
-    Dropping the cross terms alone gives eigenvalues of K^F in (0, 1) (checked in the tests
-    against scipy); the bound catches the few percent by which the symmetric part of a
-    non-symmetric K^F can still exceed 1.
-  "full": the paper's Eq. (18) unchanged.
+Force coupling (`coupling`, docs/compliance.md): "passive" (default) drops the (x, xd)-f
+cross-covariance before Q and bounds `lambda_max(sym K^F)` by `force_gain_bound`, so
+`sym(I - K^F) >= 0`: the force port never pushes back harder than it is pushed. "full" is
+Eq. (18) as the paper writes it (K^F reaches 3-9 on the demonstrations, which reverses the
+causality that produced them). Per axis, `K^F = 1 - a^2 / (a^2 + a K^V + K^P)`: R^v : R^u
+sets the mass `1 / (1 - K^F)` the person feels (`tg.felt_mass`).
 
-The force gain, per axis with the decoupled cost (docs/compliance.md; tested in
-tests/test_reproduction.py): `K^F = 1 - a^2 / (a^2 + a K^V + K^P)`,
-`a = S_ff / r_v = sqrt((1/sigma_f^2 + r_u K^F (2 - K^F)) / r_v)` (with `r_u` for the last
-term: to 1e-3). A push on the shaped plant `xdd = u + f` is felt as the mass
-`1 / (1 - K^F)` (`tpgmm_jax.felt_mass`): R^v : R^u sets it.
-
-Feedforward (Eq. (22); its signs are garbled in the paper, so derived here). With
-`e = zeta - zetabar`, `e' = A e + B nu + c`, `c = A zetabar - zetabar'`, and the value
-`V(e) = e^T S e - 2 d^T e`, stationarity of the HJB equation in e gives
-`(A - G S)^T d = S c`, `G = B R^{-1} B^T`, so `d = (A - G S)^{-T} S c` (as NOTATION.md) and
-`nu = R^{-1} B^T (-S e + d)`. tests/test_gains.py checks the sign: with it, the closed loop
-under a constant-acceleration reference settles on the optimal steady state (the
-equality-constrained minimizer of the stage cost), and the position error vanishes, while
-the feedback alone lags.
-
-What d compensates: for a reference that is consistent (`xdbar = xbar'`), `c = [0;
-fbar - xdbar'; -fbar']`, so the robot's feedforward supplies the reference acceleration
-minus the expected force (holding still against a human force fbar needs `u = -fbar`). GMR
-regresses x, xd and f separately; any inconsistency (`xdbar != xbar'`) also enters c.
-
-For a full (non-block-diagonal) R the robot's rows of `R^{-1} B^T S` are used; they equal
-`(R^u)^{-1} B1^T S` when `R = blockdiag(R^u, R^v)`.
-
-Modes, one function each (`impedance_gains` validates, shapes the cost and dispatches):
-  "infinite" (`infinite_horizon_gains`): Eq. (21) at every step, as the paper. With one R
-    for the whole trajectory `care_solver="path"` (the default "auto" on the CPU) solves
-    the CARE of step t by Newton's method warm-started from step t-1
-    (`care_path.solve_care_path`, one `lax.scan`; benchmarks/bench_gains.py times it); a
-    step whose Newton does not converge is solved again from scratch by the per-step
-    solver (counted in `care_path.solve_care_path(...).fallback`).
-    `care_solver="per_step"` solves every step independently (`care.solve_care_result`,
-    vmapped over T): the paper's, the reference the path is tested against, and what
-    "auto" uses for a per-step R_t and on an accelerator (faster there).
+Modes, one function each (`impedance_gains` validates, builds the cost, dispatches):
+  "infinite" (`infinite_horizon_gains`): Eq. (21) at every step, as the paper; the CARE by
+    the warm-started path solver (`care_path`, one R) or per step (`care`, vmapped over T).
   "finite" (`finite_horizon_gains`): the discrete-time tracking recursion on the exact
-    discretization (A_d, B_d) with the cost sampled as `Q_t dt`, `R_t dt`
-    (lqr.tracking_recursion); the gains are the discrete-time optimal ones,
-    `nu_t = -K_t e_t + k_t`, and `riccati` holds `S_t`.
-  "finite_ode" (`finite_ode_gains`): the continuous Riccati ODE integrated backwards with
-    RK4 (lqr.riccati_ode); raise `substeps` for stiff costs (large cond(Q)): RK4 needs
-    `dt / substeps` below ~2.5 / (2 max |eig(A - G S)|), else S blows up and `converged`
-    goes False.
-  Both finite modes end with the infinite-horizon solution of the last step (the robot keeps
-  holding the final reference after the trajectory, c held at its last value).
+    discretization, the cost sampled as `Q_t dt`, `R_t dt` (`lqr.tracking_recursion`).
+  "finite_ode" (`finite_ode_gains`): the continuous Riccati ODE backwards by RK4
+    (`lqr.riccati_ode`); raise `substeps` for stiff costs.
+  Both finite modes end with the infinite-horizon solution of the last step.
 
 Example:
   >>> T = 100
@@ -88,6 +45,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from tpgmm_jax import _validate, care, care_path, dare, lqr
+from tpgmm_jax.cost import (  # noqa: F401  (Eq. (18)'s pieces, re-exported)
+    decouple_force, default_cov_reg, floor_covariance, precision_from_covariance,
+    r_from_cholesky, r_from_log_diag, state_weight)
 from tpgmm_jax.linalg import mm, spd_solve, sym
 from tpgmm_jax.system import discretize, force_augmented_system
 from tpgmm_jax.types import ImpedanceGains
@@ -97,88 +57,12 @@ COUPLINGS = ("passive", "full")
 CARE_SOLVERS = ("auto", "path", "per_step")
 
 
-def default_cov_reg(dtype) -> float:
-  """Relative covariance regularizer: 1e-12 (float64), 1e-6 (float32)."""
-  return 1e-12 if jnp.finfo(dtype).bits >= 64 else 1e-6
 
 
-def precision_from_covariance(covariance, reg=None):
-  """`Q = Sigmahat^{-1}` (Eq. (18)) by a Cholesky solve, guarded against ill conditioning.
-
-  The covariance is symmetrized and regularized, `Sigma + reg * (tr(Sigma) / n) I`, which
-  bounds cond(Q) by `1 + n / reg` (about 1e13 in float64, 1e7 in float32 by default) and
-  keeps the map smooth (an eigenvalue clip would give NaN gradients at repeated
-  eigenvalues). The result is symmetrized.
-
-  Args:
-    covariance: (n, n) SPD covariance.
-    reg: relative regularizer (>= 0); default `default_cov_reg(dtype)`.
-
-  Returns:
-    Q: (n, n).
-  """
-  cov = sym(jnp.asarray(covariance))
-  n = cov.shape[-1]
-  reg = default_cov_reg(cov.dtype) if reg is None else reg
-  eye = jnp.eye(n, dtype=cov.dtype)
-  cov = cov + (reg * jnp.trace(cov) / n) * eye
-  return sym(spd_solve(cov, eye))
 
 
-def floor_covariance(covariance, floor):
-  """`Sigmahat + diag(floor)`: a measurement-resolution floor before `Q = Sigmahat^{-1}` (Eq. (18)).
-
-  Eq. (18) weighs each tracking error by the inverse GMR covariance. Where the demonstrations
-  are (nearly) noise-free -- the velocity while the arm is still, the tared wrist force before
-  the grasp -- that covariance is only the EM regularizer, and Q (hence the gains) grows
-  without a physical bound. Adding the variance of what the sensors can resolve (e.g. 1 cm,
-  3 cm/s, 0.5 N: `floor = [1e-4, 1e-3, 0.25]`) bounds Q by `diag(1 / floor)` on every block
-  (for SPD Sigmahat, `(Sigmahat + F)^{-1} < F^{-1}`). It is the covariance of the
-  demonstrations as measured by sensors with independent noise of that variance, so it keeps
-  Sigmahat's structure (an addition, not a clip: smooth, with finite gradients).
-
-  Args:
-    covariance: (..., n, n) covariance, n = 3 d (blocks x, xd, f).
-    floor: (3,) variances per block [position m^2, velocity (m/s)^2, force N^2], or (n,) per
-      dimension; every entry >= 0.
-
-  Returns:
-    (..., n, n) `covariance + diag(floor per dimension)`.
-
-  Raises:
-    ValueError: n not a multiple of 3, floor of the wrong length, or a negative (concrete)
-      entry.
-  """
-  covariance = jnp.asarray(covariance)
-  if covariance.ndim < 2 or covariance.shape[-1] != covariance.shape[-2]:
-    raise ValueError(f"covariance: expected (..., n, n), got shape {covariance.shape}")
-  n = covariance.shape[-1]
-  if n % 3 != 0:
-    raise ValueError(f"covariance: expected n = 3 d (blocks x, xd, f), got n = {n}")
-  floor = jnp.asarray(floor, covariance.dtype)
-  if floor.shape not in ((3,), (n,)):
-    raise ValueError(f"floor: expected (3,) per block or ({n},) per dimension, got shape "
-                     f"{floor.shape}")
-  if _validate.is_concrete(floor) and not bool(np.all(np.asarray(floor) >= 0)):
-    raise ValueError(f"floor: expected variances >= 0, got {np.asarray(floor)}")
-  diag = jnp.repeat(floor, n // 3) if floor.shape == (3,) else floor
-  return covariance + jnp.diag(diag)
 
 
-def decouple_force(covariance):
-  """(..., n, n) the covariance without its (x, xd)-f cross blocks ("passive" coupling).
-
-  The kinematic block (x, xd) and the force block f keep their learned values; the
-  correlations between them are set to 0, so `Q = Sigmahat^{-1}` has no force-motion terms.
-  """
-  covariance = jnp.asarray(covariance)
-  n = covariance.shape[-1]
-  if n % 3 != 0:
-    raise ValueError(f"covariance: expected n = 3 d (blocks x, xd, f), got n = {n}")
-  k = 2 * (n // 3)
-  mask = np.ones((n, n), bool)
-  mask[:k, k:] = mask[k:, :k] = False
-  return jnp.where(mask, covariance, 0.0)
 
 
 def bound_force_gain(force_gain, bound):
@@ -192,24 +76,8 @@ def bound_force_gain(force_gain, bound):
   return force_gain * scale[..., None, None]
 
 
-def r_from_log_diag(log_diag):
-  """A diagonal SPD R from its log-diagonal: (m,) -> (m, m) `diag(exp(log_diag))`."""
-  log_diag = jnp.asarray(log_diag)
-  _validate.check_ndim("log_diag", log_diag, (1,), "(m,)")
-  return jnp.diag(jnp.exp(log_diag))
 
 
-def r_from_cholesky(params):
-  """A full SPD R from unconstrained parameters: (m, m) -> (m, m) `L L^T`.
-
-  `L = tril(params, -1) + diag(exp(diag(params)))`; the upper triangle of `params` is unused.
-  Every real `params` gives an SPD R, and every SPD R has exactly one such `params`.
-  """
-  params = jnp.asarray(params)
-  _validate.check_ndim("params", params, (2,), "(m, m)")
-  _validate.check_square("params", params)
-  low = jnp.tril(params, -1) + jnp.diag(jnp.exp(jnp.diagonal(params)))
-  return mm(low, low.T)
 
 
 def _check(reference, covariance, r, dt, mode):
@@ -255,11 +123,11 @@ class RiccatiGains(NamedTuple):
   converged: jax.Array
 
 
-def _feedforward_term(a, b, s, r, c):
-  """Eq. (22): `d = (A - G S)^{-T} S c` and the input `R^{-1} B^T d`, for one step."""
+def feedforward_term(a, b, s, r, c):
+  """Eq. (22) for one step: the gain `K = R^{-1} B^T S` (Eqs. (19)-(20)) and the
+  feedforward vector `d = (A - B K)^{-T} S c` (n,), whose input is `R^{-1} B^T d`."""
   k = spd_solve(r, mm(b.T, s))
-  dvec = jnp.linalg.solve((a - mm(b, k)).T, mm(s, c[:, None]))
-  return k, spd_solve(r, mm(b.T, dvec))[:, 0]
+  return k, jnp.linalg.solve((a - mm(b, k)).T, mm(s, c[:, None]))[:, 0]
 
 
 def infinite_horizon_gains(a, b, q, r, c, *, care_solver: str = "auto", max_iter: int = 40,
@@ -295,20 +163,14 @@ def infinite_horizon_gains(a, b, q, r, c, *, care_solver: str = "auto", max_iter
   # (H100, B = 1,024-32,768 trajectories; benchmarks/RESULTS.md, issue 24).
   use_path = one_r and (care_solver == "path" or (
       care_solver == "auto" and jax.default_backend() == "cpu"))
+  rs = jnp.broadcast_to(r, q.shape[:1] + np.shape(r)[-2:])
   if use_path:
     res = care_path.solve_care_path(a, b, q, r, max_iter=max_iter, refine=refine)
   else:
-    rs = jnp.broadcast_to(r, q.shape[:1] + np.shape(r)[-2:])
     res = jax.vmap(lambda q_, r_: care.solve_care_result(
         a, b, q_, r_, max_iter=max_iter, refine=refine))(q, rs)
-  if one_r:  # R^{-1} B^T once for the trajectory
-    rinv_bt = spd_solve(r, b.T)
-    k = mm(rinv_bt[None], res.S)
-    acl_t = jnp.swapaxes(a[None] - mm(b[None], k), -1, -2)
-    dvec = jnp.linalg.solve(acl_t, mm(res.S, c[..., None]))
-    ff = mm(rinv_bt[None], dvec)[..., 0]
-  else:
-    k, ff = jax.vmap(lambda s_, r_, c_: _feedforward_term(a, b, s_, r_, c_))(res.S, rs, c)
+  k, dvec = jax.vmap(lambda s_, r_, c_: feedforward_term(a, b, s_, r_, c_))(res.S, rs, c)
+  ff = jax.vmap(lambda r_, d_: spd_solve(r_, mm(b.T, d_[:, None]))[:, 0])(rs, dvec)
   return RiccatiGains(riccati=res.S, gain=k, feedforward=ff, converged=res.converged)
 
 
@@ -331,8 +193,7 @@ def finite_ode_gains(a, b, q, r, c, dt, *, substeps: int = 4, max_iter: int = 40
     RiccatiGains; `converged` is the terminal solve's flag and the finiteness of S_t.
   """
   s_end = care.solve_care_result(a, b, q[-1], r[-1], max_iter=max_iter, refine=refine)
-  k_end = spd_solve(r[-1], mm(b.T, s_end.S))
-  d_end = jnp.linalg.solve((a - mm(b, k_end)).T, mm(s_end.S, c[-1][:, None]))[:, 0]
+  _, d_end = feedforward_term(a, b, s_end.S, r[-1], c[-1])
   sol = lqr.riccati_ode(a, b, q, r, c, dt, s_end.S, d_end, substeps=substeps)
   ok = s_end.converged & jnp.all(jnp.isfinite(sol.S), axis=(-1, -2))
   return RiccatiGains(riccati=sol.S, gain=sol.K, feedforward=sol.feedforward, converged=ok)
@@ -429,11 +290,7 @@ def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
   covariance = jnp.asarray(covariance, dtype)
   r = sym(jnp.asarray(r, dtype))
   a, b = force_augmented_system(d, dtype)
-  if cov_floor is not None:
-    covariance = floor_covariance(covariance, cov_floor)
-  if coupling == "passive":
-    covariance = decouple_force(covariance)
-  q = jax.vmap(lambda c: precision_from_covariance(c, cov_reg))(covariance)
+  q = state_weight(covariance, cov_floor=cov_floor, coupling=coupling, cov_reg=cov_reg)
   if reference_rate is None:
     rate = (jnp.gradient(reference, jnp.asarray(dt, dtype), axis=0) if t > 1
             else jnp.zeros_like(reference))
