@@ -353,7 +353,11 @@ class Evaluator:
   def rollout(self, model, origins, rotations, cost, human, key, q0=None):
     """One rollout: (sims.RolloutResult, all Riccati solves converged ()). `q0` (nv,):
     initial joints (default: the rollout's own IK, as `initial_pose`)."""
-    g = self.gains(model, origins, rotations, cost)
+    return self.rollout_gains(self.gains(model, origins, rotations, cost), origins,
+                              rotations, human, key, q0)
+
+  def rollout_gains(self, g, origins, rotations, human, key, q0=None):
+    """`rollout` for gains already computed (ImpedanceGains, T leading)."""
     task = sims.Task(origins[0], rotations[0], origins[1], rotations[1])
     res = sims.rollout(self.env, g._replace(riccati=None, converged=None), task, human, key,
                        q0)
