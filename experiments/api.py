@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 from experiments import config as config_lib
-from experiments import outputs, report, verdict
+from experiments import estimate, outputs, plausibility, report, verdict
 from experiments.config import Config, ConfigError
 from experiments.progress import Progress
 
@@ -114,8 +114,10 @@ def load_config(config_or_path, overrides=()) -> tuple[Config, str]:
 SEED_LIMIT = 2 ** 63  # jax's PRNG seeds are signed 64-bit integers
 
 
-def check_inputs(config: Config, *, connect: str | None = None, figures: bool = False) -> None:
-  """Every input problem found before anything runs, as a ConfigError."""
+def check_inputs(config: Config, *, connect: str | None = None, figures: bool = False,
+                 spawn: bool = False) -> float:
+  """Every input problem found before anything runs, as a ConfigError (the demonstrations'
+  plausibility included, `experiments.plausibility`). Returns their duration, s."""
   if config.experiment.seed >= SEED_LIMIT:
     raise ConfigError(f"experiment.seed: expected a value < 2^63 (a 64-bit seed), got "
                       f"{config.experiment.seed}")
@@ -125,17 +127,71 @@ def check_inputs(config: Config, *, connect: str | None = None, figures: bool = 
       record.parse_url(connect)
     except ValueError as e:
       raise ConfigError(f"--connect: {e}") from None
+  duration = config.demos.duration
+  planar = config.rollout.robot == "planar"
+  if figures and planar:
+    raise ConfigError("--figures: the figures show the arms in 3-D; the planar robot "
+                      "(rollout.robot = planar) has none: run without --figures")
+  if (spawn or connect) and planar:
+    raise ConfigError(f"--{'spawn' if spawn else 'connect'}: the recording shows the arms in "
+                      "3-D; the planar robot (rollout.robot = planar) has none")
+  if config.record.enabled and planar and config.experiment.kind in ("quickstart", "paper"):
+    raise ConfigError("record.enabled: the recording shows the arms in 3-D; set it to false "
+                      "for the planar robot (rollout.robot = planar)")
   if config.demos.source == "npz" and not config.model.path:
     from experiments import data
-    data.from_npz(config.demos.path)
+    demos = data.from_npz(config.demos.path)
+    plausibility.check(demos, config.rollout.robot, "demos.path")
+    duration = _duration(demos)
   if config.model.path:
     from experiments import saved
-    saved.load(config.model.path)
+    loaded = saved.load(config.model.path)
+    check_saved_robot(config, loaded.demos, config.model.path)
+    plausibility.check(loaded.demos, config.rollout.robot, "model.path")
+    duration = _duration(loaded.demos)
   if figures:
     try:
       import experiments.figures  # noqa: F401
     except ImportError as e:
       raise ConfigError(f"--figures: needs matplotlib (pip install -e '.[figures]'): {e}") from None
+  return duration
+
+
+def _duration(demos) -> float:
+  """s, the longest demonstration's time span."""
+  t = demos.data[..., 0]
+  return float((t[:, -1] - t[:, 0]).max())
+
+
+def check_size(config: Config, duration: float, progress: Progress) -> estimate.Estimate:
+  """Refuses (ConfigError) a run that cannot fit in memory; shows the estimate's line."""
+  import jax
+  kind = config.experiment.kind
+  wanted = config.sweep.n_devices if kind == "sweep" else config.tune.n_devices
+  n_devices = (wanted or len(jax.devices())) if kind in ("sweep", "tune") else 1
+  est = estimate.estimate(config, duration, n_devices)
+  available, where = estimate.available_bytes()
+  estimate.check(est, available, where)
+  progress.message(estimate.describe(est, where))
+  return est
+
+
+def check_saved_robot(config: Config, demos, path) -> None:
+  """A saved model's demonstrations are for this run's robot: D = 7 for the planar robot,
+  10 for the arms; the robot its run used (the `config.toml` beside it) is named."""
+  want = 7 if config.rollout.robot == "planar" else 10
+  got = demos.data.shape[-1]
+  if got == want:
+    return
+  beside = Path(path) if Path(path).is_dir() else Path(path).parent
+  saved_for = "'planar'" if got == 7 else "'wam' or 'arm3'"
+  try:
+    saved_for = repr(config_lib.load(str(beside / "config.toml"))[0].rollout.robot)
+  except ConfigError:
+    pass
+  raise ConfigError(f"model.path: {str(path)!r} was saved for robot {saved_for} (D = {got}); "
+                    f"rollout.robot = {config.rollout.robot!r} needs D = {want}: set "
+                    f"rollout.robot to the model's robot or learn a new model")
 
 
 def _sinks(config: Config, name: str, stage: Path, spawn: bool, connect: str | None,
@@ -202,7 +258,7 @@ def run(config_or_path, overrides=(), out=None, *, figures: bool = False, spawn:
   from tpgmm_jax import runtime
   config, config_name = load_config(config_or_path, overrides)
   name = name or config_name
-  check_inputs(config, connect=connect, figures=figures)
+  duration = check_inputs(config, connect=connect, figures=figures, spawn=spawn)
   out_dir = outputs.check(out) if out is not None else None
   if log is not None:
     try:
@@ -213,13 +269,14 @@ def run(config_or_path, overrides=(), out=None, *, figures: bool = False, spawn:
   with _fast_compile_flags(config), jax_settings(config), outputs.staged(out_dir) as stage:
     progress = Progress(quiet=quiet, log=log)
     try:
-      metrics = _run(config, name, stage, out_dir, progress, spawn, connect, figures)
+      est = check_size(config, duration, progress)
+      metrics = _run(config, name, stage, out_dir, progress, spawn, connect, figures, est)
     finally:
       progress.close()
   return metrics
 
 
-def _run(config, name, stage, out_dir, progress, spawn, connect, figures) -> dict:
+def _run(config, name, stage, out_dir, progress, spawn, connect, figures, est) -> dict:
   config_lib.write_toml(relative_paths(config, out_dir), stage / "config.toml")
   from experiments import pipeline, record
   recorder = record.Tee(_sinks(config, name, stage, spawn, connect, figures))
@@ -234,7 +291,8 @@ def _run(config, name, stage, out_dir, progress, spawn, connect, figures) -> dic
     except Exception as e:  # a viewer that went away mid-run: the metrics still get written
       warn(f"recording: could not finish streaming ({type(e).__name__}: {e})")
   metrics = {"kind": config.experiment.kind, "seed": config.experiment.seed, **metrics,
-             "wall_s": time.perf_counter() - start, "timings_s": dict(progress.timings)}
+             "wall_s": time.perf_counter() - start, "timings_s": dict(progress.timings),
+             "estimate": {"memory_gb": est.bytes / 1e9, "wall_s": est.seconds}}
   metrics["verdict"] = verdict.judge(metrics, config.verdict)
   (stage / "metrics.json").write_text(json.dumps(report.jsonable(metrics), indent=2) + "\n")
   return metrics

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments import plausibility
 from experiments.config import Config, ConfigError
 from sims import demos as sims_demos
 
@@ -110,6 +111,7 @@ def from_sim(config: Config, key, env) -> Demos:
     raise ConfigError(f"demos: all {len(ok)} simulated demonstrations went unstable")
   kept = out.select(ok)  # numpy; n_dropped counts the unstable ones
   validate(kept.data, kept.A, kept.b, key="demos")
+  plausibility.check(kept, config.rollout.robot, key="demos")
   f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
   return kept._replace(data=f64(kept.data), A=f64(kept.A), b=f64(kept.b))
 

@@ -21,6 +21,7 @@ UNITS = {
     "r": "unitless", "ratio": "unitless",
     "min_coupled_stiffness": "1/s^2", "max_spectral_radius": "unitless (< 1: stable)",
     "partner_stiffness": "N/m", "partner_damping": "N s/m", "physics_dt": "s",
+    "memory_gb": "GB",
 }
 _SKIP = ("paper_checks", "paper_claims", "kind", "seed", "timings_s", "grid", "evaluation")
 
