@@ -128,16 +128,14 @@ def check_inputs(config: Config, *, connect: str | None = None, figures: bool = 
     except ValueError as e:
       raise ConfigError(f"--connect: {e}") from None
   duration = config.demos.duration
-  planar = config.rollout.robot == "planar"
-  if figures and planar:
-    raise ConfigError("--figures: the figures show the arms in 3-D; the planar robot "
-                      "(rollout.robot = planar) has none: run without --figures")
-  if (spawn or connect) and planar:
-    raise ConfigError(f"--{'spawn' if spawn else 'connect'}: the recording shows the arms in "
-                      "3-D; the planar robot (rollout.robot = planar) has none")
-  if config.record.enabled and planar and config.experiment.kind in ("quickstart", "paper"):
-    raise ConfigError("record.enabled: the recording shows the arms in 3-D; set it to false "
-                      "for the planar robot (rollout.robot = planar)")
+  planar = config.rollout.robot == "planar"  # quickstart/paper record any robot (world.World)
+  kind = config.experiment.kind
+  for key, on in (("--figures", figures), ("--spawn", spawn), ("--connect", connect),
+                  ("record.enabled", config.record.enabled)):
+    if on and planar and kind in ("sweep", "tune"):  # the key that asks for it is named
+      fix = "set it to false" if key == "record.enabled" else "run without it"
+      raise ConfigError(f"{key}: the {kind} recording shows the arms in 3-D; {fix} for the "
+                        "planar robot (rollout.robot = planar)")
   if config.demos.source == "npz" and not config.model.path:
     from experiments import data
     demos = data.from_npz(config.demos.path)

@@ -112,8 +112,9 @@ def check_consistency(config: Config) -> Config:
   n_ctrl = 3
   for key, shape in [("control.shape", config.control.shape)] + [
       (f"sweep.shapes[{i}]", s) for i, s in enumerate(config.sweep.shapes)]:
-    if len(shape) != n_ctrl:
-      raise ConfigError(f"{key}: expected {n_ctrl} values (x1, x2, x3), got {len(shape)}")
+    if len(shape) not in (2, 3):  # d of the robot's task space: `pipeline.make_env` checks it
+      raise ConfigError(f"{key}: expected d values (x1, x2, x3; planar: x1, x2), got "
+                        f"{len(shape)}")
   if len(config.control.cov_floor) != 3:
     raise ConfigError(f"control.cov_floor: expected 3 values (position, velocity, force), "
                       f"got {len(config.control.cov_floor)}")

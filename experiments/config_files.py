@@ -45,7 +45,7 @@ def _coerce(key: str, text: str, tp):
     raise ConfigError(f"{key}: cannot read {text!r} as {article(type_name(tp))}") from None
 
 
-PATH_KEYS = ("demos", "model")  # sections whose `path` key names a file
+PATH_KEYS = ("demos", "model", "frames")  # sections whose `path` key names a file
 
 
 def load(name_or_path: str, overrides: tuple[str, ...] = ()) -> tuple[Config, str]:

@@ -15,8 +15,10 @@ class Kind:
 
 
 KINDS = {
-    "quickstart": Kind("experiments.reproduce:run", COMMON_SECTIONS + ("perturbation",)),
-    "paper": Kind("experiments.reproduce:run", COMMON_SECTIONS + ("perturbation",)),
-    "sweep": Kind("experiments.sweep:run", COMMON_SECTIONS + ("sweep", "objective")),
+    "quickstart": Kind("experiments.reproduce:run", COMMON_SECTIONS + ("perturbation",
+                                                                       "frames")),
+    "paper": Kind("experiments.reproduce:run", COMMON_SECTIONS + ("perturbation", "frames")),
+    "sweep": Kind("experiments.sweep:run", COMMON_SECTIONS + ("sweep", "objective",
+                                                          "perturbation")),
     "tune": Kind("experiments.tune:run", COMMON_SECTIONS + ("objective", "tune")),
 }

@@ -38,6 +38,10 @@ class DemosConfig:
   path: str = opt("", "npz file with data (N, T, D), A, b (source = npz); relative paths are "
                   "relative to the config file")
   n_demos: int = opt(5, "N, number of demonstrations (source = sim)", lo=1)
+  heldout: tuple[int, ...] = opt((), "indices of demonstrations left out of learning and "
+                                 "reproduced on their own frames, each compared with what the "
+                                 "person did (metrics heldout; docs/robots.md); [] = none",
+                                 lo=0)
   n_steps: int = opt(200, "T, samples recorded per demonstration (source = sim)", lo=5)
   duration: float = opt(10.0, "length of one demonstration, s (source = sim)", lo=0.0,
                         lo_open=True)
@@ -147,6 +151,25 @@ class RolloutConfig:
   partner_lag: tuple[float, ...] = opt((), "s, [lo, hi] of the rollout partner's timing lag "
                                        "behind the reference (negative: leads); [] = the "
                                        "demonstrations' partners' (-1 to 4 % of the duration)")
+  partner: str = opt("auto", "the rollout partner's plan: plan (their own bell-shaped carry "
+                     "along the reference's height, as the simulated teacher's partner) | "
+                     "reference (carries along the learned reference with its force, as "
+                     "recordings' partners did) | auto (the robot's: plan for the arms, "
+                     "reference for planar)", choices=("auto", "plan", "reference"))
+  mass: float = opt(0.0, "kg, the planar robot's mass; 0 = the mass the demonstrated force "
+                    "moves (f ~ m a + c v; docs/robots.md)", lo=0.0)
+  force_limit: float = opt(0.0, "N per axis, the planar robot's actuator limit; 0 = twice the "
+                           "force the demonstrated motion needs with that mass", lo=0.0)
+  speed_limit: float = opt(0.0, "speed beyond which a rollout counts as unstable (the arms: "
+                           "joint rad/s, 0 = 50; planar: m/s, 0 = three times the "
+                           "demonstrated peak speed)", lo=0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class FramesConfig:
+  path: str = opt("", "npz of the task parameters to reproduce for: A (B, P, D, D), b (B, P, "
+                  "D) as tpgmm_jax.to_frames takes them (frames 0 and 1: start and target); "
+                  "'' = rollout.n_rollouts draws around the demonstrations' frames")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -268,3 +291,4 @@ class Config:
   tune: TuneConfig = TuneConfig()
   verdict: VerdictConfig = VerdictConfig()
 
+  frames: FramesConfig = FramesConfig()

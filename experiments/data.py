@@ -12,7 +12,7 @@ import numpy as np
 
 from experiments import plausibility
 from experiments.config import Config, ConfigError
-from sims import demos as sims_demos
+from sims import demos as sims_demos, robots
 
 MIN_STEPS = 5  # a demonstration of fewer samples is rejected (no trajectory to learn)
 
@@ -91,9 +91,9 @@ def from_sim(config: Config, key, env) -> Demos:
   """
   import experiments
 
-  if getattr(env, "spatial_dim", 3) != 3:
-    raise ConfigError("demos.source: the simulated teacher drives the arms; the planar robot "
-                      "takes recorded demonstrations (demos.source = npz)")
+  if not robots.of(env).TEACHER:
+    raise ConfigError(f"demos.source: the simulated teacher drives the arms; robot "
+                      f"{config.rollout.robot!r} takes recorded demonstrations (demos.source = npz)")
   c = config.demos
   options = dict(experiments.FAST_COMPILE_OPTIONS) if config.experiment.fast_compile else None
   try:

@@ -2,7 +2,8 @@
 
 `FigureRecorder` takes the same logging calls as `experiments.record.Recorder`, keeps the
 arrays, and draws the figures when closed: fig3_frames.png, fig4_reference.png,
-fig5_reproductions.png, fig6_gains.png, fig7_perturbations.png (those with data).
+fig5_reproductions.png, fig6_gains.png, fig7_perturbations.png, heldout.png (those with
+data).
 Positions are drawn in the (x1, x3) plane: along the carrying direction and the height.
 """
 
@@ -194,11 +195,41 @@ class FigureRecorder:
       axes[1, c].legend(fontsize=7)
     self._save(fig, "fig7_perturbations.png")
 
+  def heldout(self, times, demos, reference, executed):
+    """Held-out demonstrations (H, T_demo, 10) beside their reproductions: references (H, T,
+    9), executed paths (H, T, 3), at `times` (T,)."""
+    self.store["heldout"] = (np.asarray(times), np.asarray(demos), np.asarray(reference),
+                             np.asarray(executed))
+
+  def _heldout(self):
+    """heldout.png: each held-out demonstration, its reference and the executed path in the
+    (x1, x3) plane, and the force norms of the demonstration and the reference over time."""
+    times, demos, reference, executed = self.store["heldout"]
+    i, j = PLANE
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for h, c in zip(range(len(demos)), plt.cm.tab10.colors * 10):
+      lab = lambda text: text if h == 0 else None  # noqa: E731
+      axes[0].plot(demos[h, :, 1 + i], demos[h, :, 1 + j], "--", color=c, label=lab("demo"))
+      axes[0].plot(reference[h, :, i], reference[h, :, j], color=c, lw=1,
+                   label=lab("reference"))
+      axes[0].plot(executed[h, :, i], executed[h, :, j], ":", color=c, lw=2,
+                   label=lab("executed"))
+      axes[1].plot(demos[h, :, 0], np.linalg.norm(demos[h, :, 7:10], axis=-1), "--", color=c,
+                   label=lab("demo |f|"))
+      axes[1].plot(times, np.linalg.norm(reference[h, :, 6:9], axis=-1), color=c,
+                   label=lab("reference |f|"))
+    _plane(axes[0], "Held-out demonstrations and their reproductions")
+    axes[1].set_xlabel("t (s)")
+    axes[1].set_ylabel("force (N)")
+    for ax in axes:
+      ax.legend(fontsize=7)
+    self._save(fig, "heldout.png")
+
   def close(self):
     """Draws every figure that has data."""
     self.out_dir.mkdir(parents=True, exist_ok=True)
     for needed, draw in (("tpgmm", self._fig3), ("reference", self._fig4),
                          ("reproductions", self._fig5), ("gains", self._fig6),
-                         ("perturbations", self._fig7)):
+                         ("perturbations", self._fig7), ("heldout", self._heldout)):
       if self.store.get(needed):
         draw()

@@ -31,12 +31,12 @@ import numpy as np
 
 import sims
 import tpgmm_jax as tg
-from sims import ik as sims_ik
-from sims import tasks as tasks_lib
+from sims import robots
 from tpgmm_jax.frames import task_frames
 from experiments import data as data_lib
 from experiments import objective
-from experiments.config import Config, ConfigError
+from experiments.config import KINDS, Config, ConfigError
+from experiments.frames import check_reach, frame_poses, new_frames, tasks  # noqa: F401
 
 KEY_NAMES = ("demos", "init", "frames", "rollouts")
 # Metrics per rollout, in the sweep csv's column order (objective first; then `sims.Metrics`).
@@ -50,30 +50,62 @@ def keys(seed: int) -> dict[str, jax.Array]:
   return {n: jax.random.fold_in(root, i) for i, n in enumerate(KEY_NAMES)}
 
 
-def make_env(config: Config) -> sims.Env:
-  """The simulated robot and loop rates of the config (`rollout.*`, `experiment.dtype`);
-  `rollout.robot = "planar"` gives a `sims.planar.PlanarEnv`."""
+def make_env(config: Config):
+  """The simulated robot and loop rates of the config (`rollout.*`, `experiment.dtype`): the
+  only place a robot is named (`sims.robots.make_env`); a key the robot does not take is a
+  one-line ConfigError naming the key and the robot."""
   ro = config.rollout
-  if ro.robot != "wam" and (ro.object_mass or ro.payload_error):
-    raise ConfigError(f"rollout.object_mass / rollout.payload_error: the carried object and "
-                      f"its payload model are the WAM's; robot {ro.robot!r} has none")
-  if ro.robot == "planar":
-    from sims import planar
-    try:
-      return planar.make_env(physics_dt=ro.physics_dt, control_dt=ro.control_dt,
-                             noise_std=ro.force_noise, shape_inertia=ro.inertia_shaping,
-                             dtype=jnp.dtype(config.experiment.dtype))
-    except ValueError as e:
-      raise ConfigError(f"rollout: {e}") from None
   try:
-    return sims.make_env(ro.robot, physics_dt=ro.physics_dt, control_dt=ro.control_dt,
-                         osc=sims.OSCConfig(shape_inertia=ro.inertia_shaping),
-                         noise_std=ro.force_noise, checkpoint=False,
-                         force_feedback=ro.force_feedback,
-                         object_mass=ro.object_mass or None, payload_error=ro.payload_error,
-                         dtype=jnp.dtype(config.experiment.dtype))
+    env = robots.make_env(ro.robot, physics_dt=ro.physics_dt, control_dt=ro.control_dt,
+                          shape_inertia=ro.inertia_shaping, noise_std=ro.force_noise,
+                          checkpoint=False, force_feedback=ro.force_feedback,
+                          object_mass=ro.object_mass or None, payload_error=ro.payload_error,
+                          dtype=jnp.dtype(config.experiment.dtype))
   except ValueError as e:
-    raise ConfigError(f"rollout: {e}") from None
+    raise ConfigError(f"rollout.{e}") from None
+  check_dims(config, env)
+  return env
+
+
+def check_dims(config: Config, env) -> None:
+  """The keys that count axes against the robot's d: control.shape, sweep.shapes,
+  perturbation.axes; and a partner lag only where the partner has a plan to lag."""
+  d, robot = env.dim, config.rollout.robot
+  names = ", ".join(f"x{i + 1}" for i in range(d))
+  read = KINDS[config.experiment.kind].sections
+  shapes = [("control.shape", config.control.shape)] + [
+      (f"sweep.shapes[{i}]", sh) for i, sh in enumerate(config.sweep.shapes) if "sweep" in read]
+  for key, shape in shapes:
+    if len(shape) != d:
+      raise ConfigError(f"{key}: robot {robot!r} has {d} axes ({names}): expected {d} values, "
+                        f"got {len(shape)}")
+  bad = [a for a in config.perturbation.axes if a > d]
+  if config.perturbation.enabled and bad and "perturbation" in read:
+    raise ConfigError(f"perturbation.axes: robot {robot!r} has axes 1..{d} ({names}; x{d} "
+                      f"vertical), got {bad[0]}")
+  if config.rollout.partner_lag and partner_follow(config, env):
+    raise ConfigError("rollout.partner_lag: the partner carrying along the reference "
+                      "(rollout.partner = reference) has no plan of their own to lag")
+
+
+def partner_follow(config: Config, env) -> float:
+  """`HumanParams.follow` of the config's partner: 1 carries along the reference, 0 its own
+  plan (`rollout.partner`; auto: the robot's `PARTNER`)."""
+  kind = config.rollout.partner
+  if kind == "auto":
+    kind = robots.of(env).PARTNER
+  return 1.0 if kind == "reference" else 0.0
+
+
+def adapt_env(config: Config, env, demos: data_lib.Demos):
+  """The run's env sized for its demonstrations (`rollout.mass`, `force_limit`,
+  `speed_limit`; 0 = derived from them, the robot's `adapt`)."""
+  ro = config.rollout
+  try:
+    return robots.of(env).adapt(env, demos.data, mass=ro.mass, force_limit=ro.force_limit,
+                                speed_limit=ro.speed_limit)
+  except ValueError as e:
+    raise ConfigError(str(e)) from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,18 +141,12 @@ def compiler_options(fast_compile: bool):
 # Checks (ConfigError, before anything is traced).
 
 
-def spatial_dim(env) -> int:
-  """d of the robot's task space: 2 for `sims.planar`, 3 for the arms."""
-  return int(getattr(env, "spatial_dim", 3))
-
-
-def check_demos(demos: data_lib.Demos, env=None) -> data_lib.Demos:
-  """The arms need D = 10 (`[t; x; xd; f]` in 3-D), the planar robot D = 7 (2-D)."""
-  d = spatial_dim(env)
-  if demos.spatial_dim != d:
-    robot = "the planar robot (rollout.robot = planar)" if d == 2 else "the arms"
-    raise ConfigError(f"demos.path: {robot} need D = {1 + 3 * d} ([t; x; xd; f] in {d}-D), "
-                      f"got D = {demos.data.shape[-1]}")
+def check_demos(demos: data_lib.Demos, env) -> data_lib.Demos:
+  """Demonstrations of the robot's task space: D = 1 + 3 d (`[t; x; xd; f]` in d-D)."""
+  d = env.dim
+  if demos.data.shape[-1] != 1 + 3 * d:
+    raise ConfigError(f"demos.path: robot {type(env).__name__} ({d}-D) needs D = {1 + 3 * d} "
+                      f"([t; x; xd; f] in {d}-D), got D = {demos.data.shape[-1]}")
   return demos
 
 
@@ -138,21 +164,6 @@ def check_devices(n_devices: int, key: str) -> int:
     return len(sharding.devices(n_devices))
   except ValueError as e:
     raise ConfigError(f"{key}: {e}") from None
-
-
-def tasks(origins: np.ndarray, rotations: np.ndarray, dtype) -> sims.Task:
-  """Start/target frames (B, 2, 3), (B, 2, 3, 3) -> a batched `sims.Task`."""
-  f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
-  return sims.Task(f(origins[:, 0]), f(rotations[:, 0]), f(origins[:, 1]), f(rotations[:, 1]))
-
-
-def check_reach(env: sims.Env, origins, rotations) -> None:
-  """Every start/target frame (B, 2, 3) within the robot's reach (`sims.check_task`)."""
-  try:
-    sims.check_task(env.sm, tasks(np.asarray(origins), np.asarray(rotations),
-                                  env.sm.mx.opt.timestep.dtype))
-  except ValueError as e:
-    raise ConfigError(f"rollout.frame_jitter: new frames out of the robot's reach ({e})") from None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -224,59 +235,20 @@ def control_times(demos: data_lib.Demos, control_dt: float) -> np.ndarray:
 
 
 def cost_matrix(r: float, ratio: float, shape) -> np.ndarray:
-  """(6, 6) float64 `R = blockdiag(R^u, R^v)`, `R^u = r diag(shape)`, `R^v = ratio R^u`
+  """(2d, 2d) float64 `R = blockdiag(R^u, R^v)`, `R^u = r diag(shape)`, `R^v = ratio R^u`
   (Eq. (18)); callers cast it to their dtype."""
   diag = r * np.asarray(shape, np.float64)
   return np.diag(np.concatenate([diag, ratio * diag]))
 
 
-def new_frames(key: jax.Array, origins: np.ndarray, rotations: np.ndarray, n: int,
-               jitter: float, angle: float, sm=None) -> tuple[np.ndarray, np.ndarray]:
-  """Nominal frames and n randomized ones around them.
-
-  The nominal frame j has the demonstrations' mean origin and the first demonstration's
-  rotation; a new frame is offset uniformly in [-jitter, jitter] per axis and turned by a
-  uniform yaw in [-angle, angle] about the world's vertical. With `sm` (a `sims.SimModel`)
-  only frame sets whose origins the arm can reach are kept (`sims.tasks.reachable`): draws
-  are repeated until n are found.
-
-  Args:
-    origins: (N, P, 3), rotations: (N, P, 3, 3) of the demonstrations' frames.
-
-  Returns:
-    origins (1 + n, P, 3) and rotations (1 + n, P, 3, 3); index 0 is the nominal set.
-
-  Raises:
-    ConfigError: fewer than n reachable sets in 20 rounds of draws.
-  """
-  p = origins.shape[1]
-  nominal_o, nominal_r = origins.mean(0), rotations[0]
-  kept_o, kept_r = [], []
-  for i in range(20):
-    k1, k2 = jax.random.split(jax.random.fold_in(key, i) if i else key)
-    offset = np.asarray(jax.random.uniform(k1, (n, p, 3), minval=-jitter, maxval=jitter))
-    yaw = np.asarray(jax.random.uniform(k2, (n, p), minval=-angle, maxval=angle))
-    c, s = np.cos(yaw), np.sin(yaw)
-    rz = np.zeros((n, p, 3, 3))
-    rz[..., 0, 0], rz[..., 0, 1], rz[..., 1, 0], rz[..., 1, 1], rz[..., 2, 2] = c, -s, s, c, 1.0
-    o, r = nominal_o[None] + offset, rz @ nominal_r[None]
-    ok = np.all(tasks_lib.reachable(sm, o), axis=-1) if sm is not None else np.ones(n, bool)
-    kept_o.append(o[ok])
-    kept_r.append(r[ok])
-    if sum(len(a) for a in kept_o) >= n:
-      break
-  o, r = np.concatenate(kept_o)[:n], np.concatenate(kept_r)[:n]
-  if len(o) < n:
-    raise ConfigError(f"rollout.frame_jitter: only {len(o)} of {n} new frame sets within the "
-                      f"robot's reach after 20 rounds of draws; reduce the jitter")
-  return np.concatenate([nominal_o[None], o]), np.concatenate([nominal_r[None], r])
-
-
-def sample_partners(config: Config, key: jax.Array, n: int, duration: float, dtype):
-  """n sampled partners (`sims.sample_humans`, `rollout.human`) and n noise keys (n, 2)."""
+def sample_partners(config: Config, key: jax.Array, n: int, duration: float, dtype, env=None):
+  """n sampled partners (`sims.sample_humans`, `rollout.human`, `rollout.partner`) of
+  `env`'s dimension (default 3) and n noise keys (n, 2)."""
   k_h, k_noise = jax.random.split(key)
   humans = sims.sample_humans(k_h, n, float(duration),
                               optimal=1.0 if config.rollout.human == "optimal" else 0.0,
+                              dim=env.dim if env is not None else 3,
+                              follow=partner_follow(config, env) if env is not None else 0.0,
                               dtype=dtype)
   return humans, jax.random.split(k_noise, n)
 
@@ -324,31 +296,34 @@ class Evaluator:
                cov_floor=tuple(c.cov_floor), coupling=c.coupling,
                force_gain_bound=float(c.force_gain_bound), reference=c.reference)
 
-  def controller(self, model, origins, rotations, cost):
-    """Frames (P, 3), (P, 3, 3) and R (6, 6) -> (product GMM (Eqs. 6-8), GMR covariances
-    (T, 9, 9) (Eqs. 10-15), ImpedanceGains (T leading) (Eqs. 18-22))."""
+  def controller(self, model, origins, rotations, cost) -> tg.Reproduction:
+    """Frames (P, d), (P, d, d) and R (2d, 2d) -> `tg.Reproduction` (product GMM (Eqs.
+    6-8), the reference and its GMR covariance (T, 3d, 3d) (Eqs. 10-15), ImpedanceGains (T
+    leading) (Eqs. 18-22))."""
+    return self.controller_for(model, *task_frames(origins, rotations), cost)
+
+  def controller_for(self, model, a, b, cost) -> tg.Reproduction:
+    """`controller` for task parameters A (P, D, D), b (P, D) as `tg.to_frames` takes them."""
     dtype = model.means.dtype
-    a, b = task_frames(origins, rotations)
     rep = tg.reproduce(model, a, b, jnp.asarray(self.times, dtype), cost,
                        dt=jnp.asarray(self.env.control_dt, dtype), reference=self.reference,
                        mode=self.mode, feedforward=self.feedforward, cov_floor=self.cov_floor,
                        coupling=self.coupling, force_gain_bound=self.force_gain_bound)
-    return rep.gmm, rep.reference.covariance, rep.gains
+    return rep
 
   def gains(self, model, origins, rotations, cost):
-    """Frames (P, 3), (P, 3, 3) and R (6, 6) -> ImpedanceGains (T leading)."""
-    return self.controller(model, origins, rotations, cost)[2]
+    """Frames (P, d), (P, d, d) and R (2d, 2d) -> ImpedanceGains (T leading)."""
+    return self.controller(model, origins, rotations, cost).gains
 
   def initial_pose(self, model, origins, rotations):
-    """(nv,) joints at the reference's start (the rollout's IK: the same reference as the
-    gains', `tg.time_reference`), independent of R."""
+    """(nv,) joints at the reference's start (the robot's `initial_pose`: the same reference
+    as the gains', `tg.time_reference`), independent of R."""
     dtype = model.means.dtype
     a, b = task_frames(origins, rotations)
     ref = tg.time_reference(tg.product(model, a, b), jnp.asarray(self.times, dtype),
                             self.env.control_dt, self.reference,
                             tg.reproduction.reference_floor(self.cov_floor))
-    q0, _ = sims_ik.solve_ik(self.env.sm, ref.state[0, :3], iters=self.env.ik_iters)
-    return q0
+    return robots.of(self.env).initial_pose(self.env, ref.state[0, :self.env.dim])
 
   def rollout(self, model, origins, rotations, cost, human, key, q0=None):
     """One rollout: (sims.RolloutResult, all Riccati solves converged ()). `q0` (nv,):
@@ -375,23 +350,28 @@ class Evaluator:
     return out
 
 
-def _controllers(ev: Evaluator, model, origins, rotations, cost):
-  return jax.vmap(ev.controller, in_axes=(None, 0, 0, None))(model, origins, rotations, cost)
+def _controllers(ev: Evaluator, model, a, b, cost):
+  return jax.vmap(ev.controller_for, in_axes=(None, 0, 0, None))(model, a, b, cost)
 
 
-def controllers(config: Config, ev: Evaluator, model: tg.TPGMM, origins, rotations,
-                cost=None):
-  """`ev.controller` for every set of frames (B, P, 3), (B, P, 3, 3), one compiled program.
+def controllers(config: Config, ev: Evaluator, model: tg.TPGMM, origins=None, rotations=None,
+                cost=None, *, frames=None) -> tg.Reproduction:
+  """`ev.controller` for every set of frames, one compiled program.
 
   Args:
-    cost: (6, 6) R; default the config's `control` R.
+    origins, rotations: (B, P, d), (B, P, d, d) frame poses (`tg.task_frames`), or
+    frames: (A (B, P, D, D), b (B, P, D)) the task parameters themselves.
+    cost: (2d, 2d) R; default the config's `control` R.
 
   Returns:
-    product GMMs (B leading), GMR covariances (B, T, 9, 9), gains (B, T leading).
+    `tg.Reproduction` with a B axis: product GMMs, references (their GMR covariances (B, T,
+    3d, 3d)), gains (B, T leading).
   """
   dtype = jnp.dtype(config.experiment.dtype)
   if cost is None:
     c = config.control
     cost = cost_matrix(c.r, c.ratio, c.shape)
-  return _jit(_controllers, config)(ev, model, jnp.asarray(origins, dtype),
-                                    jnp.asarray(rotations, dtype), jnp.asarray(cost, dtype))
+  if frames is None:
+    frames = jax.vmap(task_frames)(jnp.asarray(origins, dtype), jnp.asarray(rotations, dtype))
+  a, b = (jnp.asarray(x, dtype) for x in frames)
+  return _jit(_controllers, config)(ev, model, a, b, jnp.asarray(cost, dtype))

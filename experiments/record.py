@@ -8,6 +8,8 @@ Experiments compute first and log after (a separate stage), with numpy arrays. E
                                      the start / target frame (Fig. 3)
   world/<name>/gaussians, reference  product of Gaussians and GMR path for new frames (Fig. 5)
   world/<name>/executed              the robot's executed paths (sample of rollouts)
+  world/heldout/demo_<h>/...         a held-out demonstration, its reference and executed path
+  plots/heldout/demo_<h>/force       its force norm beside the reference's
   world/robot/links/<body>, skeleton robot links from the simulation (MJX xpos / xquat)
   plots/reference/<block>/<axis>     GMR mean and +-2 sigma band over time (Fig. 4)
   plots/gains/<gain>                 diagonals of K^P, K^V, K^F over time (Fig. 6)
@@ -16,7 +18,8 @@ Experiments compute first and log after (a separate stage), with numpy arrays. E
   plots/rollouts/<quantity>          mean and 5-95 % band over all rollouts
   stats/<metric>                     histogram of a per-rollout metric over all rollouts
 
-Time series go in bulk with `send_columns` on the `time` timeline (seconds); static geometry
+A d-D robot's arrays are logged in the world's 3-D (`World`: the planar robot's plane is
+the x-z plane). Time series go in bulk with `send_columns` on the `time` timeline (seconds); static geometry
 with one `log` each. MuJoCo quaternions (wxyz) are converted to Rerun's (xyzw).
 """
 
@@ -25,6 +28,9 @@ import urllib.parse
 from pathlib import Path
 
 import numpy as np
+
+from experiments.world import (World, ellipsoids, rotation_matrix,  # noqa: F401
+                               rotation_to_quat_xyzw, wxyz_to_xyzw)
 
 CONNECT_SCHEMES = ("rerun", "rerun+http", "rerun+https")
 CONNECT_TIMEOUT_S = 3.0  # the wait for a --connect viewer before the run goes on without it
@@ -48,49 +54,6 @@ def frame_name(j: int) -> str:
 def colors(n: int) -> np.ndarray:
   """(n, 3) uint8 colors, cycling a qualitative palette."""
   return _PALETTE[np.arange(n) % len(_PALETTE)]
-
-
-def rotation_to_quat_xyzw(rot: np.ndarray) -> np.ndarray:
-  """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (x, y, z, w)."""
-  rot = np.asarray(rot, np.float64)
-  m = rot.reshape(-1, 3, 3)
-  q = np.empty((len(m), 4))
-  for i, r in enumerate(m):  # Shepperd's method, branch on the largest diagonal term
-    tr = np.trace(r)
-    if tr > 0:
-      s = 2.0 * np.sqrt(1.0 + tr)
-      q[i] = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, s / 4]
-    else:
-      k = int(np.argmax(np.diag(r)))
-      a, b = (k + 1) % 3, (k + 2) % 3
-      s = 2.0 * np.sqrt(1.0 + r[k, k] - r[a, a] - r[b, b])
-      v = np.empty(4)
-      v[k], v[a], v[b] = s / 4, (r[a, k] + r[k, a]) / s, (r[b, k] + r[k, b]) / s
-      v[3] = (r[b, a] - r[a, b]) / s
-      q[i] = v
-  return (q / np.linalg.norm(q, axis=1, keepdims=True)).reshape(rot.shape[:-2] + (4,))
-
-
-def rotation_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
-  """(4,) unit quaternion (x, y, z, w) -> (3, 3) rotation matrix."""
-  x, y, z, w = np.asarray(quat_xyzw, np.float64) / np.linalg.norm(quat_xyzw)
-  return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                   [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                   [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def wxyz_to_xyzw(quat: np.ndarray) -> np.ndarray:
-  """MuJoCo's (..., 4) w, x, y, z quaternions -> Rerun's x, y, z, w."""
-  return np.roll(np.asarray(quat), -1, axis=-1)
-
-
-def ellipsoids(means: np.ndarray, covs: np.ndarray, n_sigma: float = 2.0):
-  """(K, 3) means and (K, 3, 3) covariances -> centers, half sizes, quaternions (xyzw)."""
-  vals, vecs = np.linalg.eigh(np.asarray(covs, np.float64))
-  flip = np.linalg.det(vecs) < 0
-  vecs[flip, :, 0] *= -1.0
-  half = n_sigma * np.sqrt(np.clip(vals, 0.0, None))
-  return np.asarray(means, np.float64), half, rotation_to_quat_xyzw(vecs)
 
 
 def parse_url(url: str) -> tuple[str, int]:
@@ -357,6 +320,20 @@ class Recorder:
     self.rec.log("world/robot/skeleton", rr.LineStrips3D([], radii=0.02, colors=[90, 90, 90]),
                  static=True)
 
+  def heldout(self, times: np.ndarray, demos: np.ndarray, reference: np.ndarray,
+              executed: np.ndarray) -> None:
+    """Held-out demonstrations (H, T_demo, 10) in the world beside their references (H, T,
+    9) and executed paths (H, T, 3); the force norms over time."""
+    for h, c in enumerate(colors(len(demos))):
+      self._strips(f"world/heldout/demo_{h}/demo", [demos[h, :, 1:4]], color=c)
+      self._strips(f"world/heldout/demo_{h}/reference", [reference[h, :, :3]], color=[0, 0, 0])
+      self._strips(f"world/heldout/demo_{h}/executed", [executed[h]], color=[214, 39, 40])
+      f = np.interp(times, demos[h, :, 0], np.linalg.norm(demos[h, :, 7:10], axis=-1))
+      self._series(f"plots/heldout/demo_{h}/force", times,
+                   np.stack([f, np.linalg.norm(reference[h, :, 6:9], axis=-1)], 1),
+                   ["demo |f|", "reference |f|"])
+    self.views.add("heldout")
+
   def text(self, entity: str, body: str) -> None:
     """A markdown document (e.g. the metrics summary)."""
     self.rec.log(entity, self.rr.TextDocument(body, media_type="text/markdown"), static=True)
@@ -373,7 +350,8 @@ class Recorder:
     plots = [rrb.TimeSeriesView(origin=f"plots/{key}", name=title) for key, title in (
         ("reference", "GMR reference (Fig. 4)"), ("gains", "Gain diagonals (Fig. 6)"),
         ("perturbation", "Perturbations (Fig. 7)"),
-        ("compliance", "Compliance: felt mass, forces"), ("rollouts", "Rollouts"))
+        ("compliance", "Compliance: felt mass, forces"), ("rollouts", "Rollouts"),
+        ("heldout", "Held-out demonstrations"))
         if key in self.views]
     if "stats" in self.views:
       plots.append(rrb.BarChartView(origin="stats", name="Metric histograms"))

@@ -23,8 +23,10 @@ import numpy as np
 import sims
 import tpgmm_jax as tg
 from experiments import data as data_lib
+from experiments import frames as frames_lib
 from experiments import paper_checks, pipeline, saved, simulate
-from experiments.config import ConfigError
+from experiments import world as world_lib
+from sims import robots
 
 
 def gain_limits(gains, physics_dt: float) -> dict:
@@ -77,7 +79,7 @@ def good_gains(gains) -> np.ndarray:
   return ok
 
 
-def compliance_report(config, gains, good, sim, times) -> dict:
+def compliance_report(env, gains, good, sim, times) -> dict:
   """What the person feels and what the robot commands, from the gains and the rollouts
   (`good` (B, T): the steps with valid gains, `good_gains`; the others are left out).
 
@@ -119,15 +121,13 @@ def compliance_report(config, gains, good, sim, times) -> dict:
                                                  axis=-1)[good].max()),
          "max_command_t0": float(np.max(np.linalg.norm(sim.command_t0, axis=-1))),
          "times": t.tolist(), "felt_mass": felt[0].tolist()}
-  if kf.shape[-1] == 3:
-    from sims import links, payload
-    lift = np.asarray(payload.lift(jax.tree.map(lambda a: a[0], h), t))
-    mob = links.mobility(config.rollout.robot, sim.nominal.q, lift,
-                         config.rollout.object_mass or None)
-    margin = np.linalg.eigvalsh(0.5 * (mob - kf[0] + np.swapaxes(mob - kf[0], -1, -2)))[:, 0]
-    margin = np.where(good[0], margin, np.nan)
-    out["no_shaping_margin"] = margin.tolist()
-    out["min_no_shaping_margin"] = float(np.nanmin(margin)) if good[0].any() else None
+  from sims import payload
+  lift = np.asarray(payload.lift(jax.tree.map(lambda a: a[0], h), t))
+  mob = robots.of(env).mobility(env, sim.nominal.q, lift)
+  margin = np.linalg.eigvalsh(0.5 * (mob - kf[0] + np.swapaxes(mob - kf[0], -1, -2)))[:, 0]
+  margin = np.where(good[0], margin, np.nan)
+  out["no_shaping_margin"] = margin.tolist()
+  out["min_no_shaping_margin"] = float(np.nanmin(margin)) if good[0].any() else None
   return out
 
 
@@ -149,34 +149,26 @@ def rollout_statistics(metrics: sims.Metrics) -> dict:
 
 def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   """Runs the experiment; returns the metrics (see the module docstring)."""
-  config, env = ctx.config, ctx.env
+  config = ctx.config
   ro = config.rollout
-  if recorder.active and pipeline.spatial_dim(env) != 3:
-    raise ConfigError("record.enabled: the recording shows the arms in 3-D; set it to false "
-                      "for the planar robot (rollout.robot = planar)")
   with progress.stage("demonstrations"):
-    demos = pipeline.demonstrations(ctx)
-  save_demos(demos, out_dir)
+    all_demos = pipeline.demonstrations(ctx)
+  save_demos(all_demos, out_dir)
+  demos, heldout = frames_lib.split(config, all_demos)
+  env = pipeline.adapt_env(config, ctx.env, demos)
   with progress.stage("model (loaded)" if config.model.path else "learning (EM)"):
     X, model, info, bic = pipeline.learn(config, demos, ctx.keys["init"])
     jax.block_until_ready(model)
-  d = pipeline.spatial_dim(env)
-  if d == 3:
-    origins, rotations = pipeline.new_frames(ctx.keys["frames"], *demos.frame_poses(),
-                                             ro.n_rollouts, ro.frame_jitter, ro.angle_jitter,
-                                             sm=env.sm)
-    pipeline.check_reach(env, origins, rotations)
-  else:  # the planar robot: no reach limit; frames turned in the plane
-    from sims import planar_sim
-    origins, rotations = planar_sim.new_frames(ctx.keys["frames"], *demos.frame_poses(),
-                                               ro.n_rollouts, ro.frame_jitter, ro.angle_jitter)
+  fr = frames_lib.frames(config, ctx.keys["frames"], demos, heldout, env)
+  origins, rotations = pipeline.frame_poses(fr.A, fr.b, env.dim)
   times = pipeline.control_times(demos, ro.control_dt)
   ev = pipeline.Evaluator.from_config(config, times, env)
   with progress.stage("controllers (GMR, CARE)"):
     c = config.control
-    gmm, cov, gains = jax.block_until_ready(pipeline.controllers(
-        config, ev, model, origins, rotations,
-        pipeline.cost_matrix(c.r, c.ratio, tuple(c.shape)[:d])))
+    rep = jax.block_until_ready(pipeline.controllers(
+        config, ev, model, cost=pipeline.cost_matrix(c.r, c.ratio, c.shape),
+        frames=(fr.A, fr.b)))
+  gains = rep.gains
   nominal_gains = jax.tree.map(lambda a: np.asarray(a[0]), gains)
   saved.save(Path(out_dir) / saved.FILENAME, demos, model, info, bic, times, nominal_gains)
   with progress.stage("simulation (compile and run)"):
@@ -189,6 +181,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
       "n_demos": int(demos.data.shape[0]), "n_steps": int(demos.data.shape[1]),
       "demos_unstable": int(demos.n_dropped),
       "n_components": int(model.means.shape[0]),
+      "frames": fr.source, "robot": robot_report(env),
       "em": {"n_iter": int(info.n_iter), "converged": bool(info.converged),
              "log_likelihood": float(np.asarray(info.log_likelihood)[int(info.n_iter) - 1]),
              "bic": float(bic)},
@@ -215,32 +208,54 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
                                                pt.magnitude, centre - pt.width / 2,
                                                centre + pt.width / 2)
   if n_good:
-    metrics["compliance"] = compliance_report(config, gains, good, sim, times)
+    metrics["compliance"] = compliance_report(env, gains, good, sim, times)
+  if heldout is not None:
+    metrics["heldout"] = frames_lib.heldout_report(config, heldout, times,
+                                                   np.asarray(gains.reference)[1:],
+                                                   sim.positions, sim.forces)
 
   if recorder.active:
     with progress.stage("logging"):
-      _log(config, recorder, demos, X, model, gmm, cov, gains, times, sim)
+      _log(config, env, recorder, demos, X, model, rep, times, sim, heldout)
   return metrics
 
 
-def _log(config, recorder, demos, X, model, gmm, cov, gains, times, sim) -> None:
-  """Everything the recording and figures show, from the computed arrays (numpy)."""
+def robot_report(env) -> dict:
+  """The robot the rollouts ran on: `dim` (d), `speed_limit` (the unstable threshold: joint
+  rad/s for the arms, m/s for the planar robot) and, where the robot has them as sizes (the
+  planar robot, `sims.robots.planar.adapt`), `mass_kg` and `force_limit_n` (per axis)."""
+  return {"dim": int(env.dim), "speed_limit": float(env.vel_limit),
+          **robots.of(env).sizes(env)}
+
+
+def _log(config, env, recorder, demos, X, model, rep, times, sim, heldout) -> None:
+  """Everything the recording and figures show, from the computed arrays (numpy), in the
+  world's 3-D (`record.World` of the robot)."""
+  robot = robots.of(env)
+  w = world_lib.World(robot.to_world, robot.to_world_rotation, env.dim)
+  gmm, cov, gains = rep.gmm, rep.reference.covariance, rep.gains
   npy = lambda a: np.asarray(a, np.float64)  # noqa: E731
   origins, rotations = demos.frame_poses()
-  recorder.demos(demos.data, origins, rotations)
-  recorder.tpgmm(npy(X), npy(model.means), npy(model.covs))
+  recorder.demos(w.data(demos.data), w.vec(origins), w.rotation(rotations))
+  recorder.tpgmm(w.data(npy(X)), w.data(npy(model.means)), w.data_cov(npy(model.covs)))
   n_show = min(config.record.n_sample + 1, len(gains.reference))
   for i in range(n_show):
     name = "nominal" if i == 0 else f"reproduction_{i}"
-    recorder.reproduction(name, npy(gmm.means[i]), npy(gmm.covs[i]), npy(gains.reference[i]))
-  recorder.reference(times, npy(gains.reference[0]), npy(cov[0]))
-  recorder.gains(times, npy(gains.stiffness[0]), npy(gains.damping[0]),
-                 npy(gains.force_gain[0]),
-                 batch=(npy(gains.stiffness), npy(gains.damping), npy(gains.force_gain)))
-  simulate.log(config, recorder, sim)
+    recorder.reproduction(name, w.data(npy(gmm.means[i])), w.data_cov(npy(gmm.covs[i])),
+                          w.state(npy(gains.reference[i])))
+  recorder.reference(times, w.state(npy(gains.reference[0])), w.state_cov(npy(cov[0])))
+  recorder.gains(times, w.mat(npy(gains.stiffness[0])), w.mat(npy(gains.damping[0])),
+                 w.mat(npy(gains.force_gain[0])),
+                 batch=(w.mat(npy(gains.stiffness)), w.mat(npy(gains.damping)),
+                        w.mat(npy(gains.force_gain))))
+  simulate.log(config, env, recorder, sim, w)
   if sim.push_deviations:
-    recorder.pushes(times, sim.push_deviations, sim.push_sensed, sim.pulses)
+    recorder.pushes(times, w.axes(sim.push_deviations), w.axes(sim.push_sensed),
+                    w.axes(sim.pulses))
   nominal = sim.nominal
-  recorder.compliance(times, npy(nominal.x), npy(gains.stiffness[0]),
-                      tg.felt_mass(npy(gains.force_gain[0])), npy(nominal.f),
-                      npy(nominal.f_human))
+  recorder.compliance(times, w.vec(nominal.x), w.mat(npy(gains.stiffness[0])),
+                      w.vec(tg.felt_mass(npy(gains.force_gain[0]))), w.vec(nominal.f),
+                      w.vec(nominal.f_human))
+  if heldout is not None:
+    recorder.heldout(times, w.data(heldout.data), w.state(npy(gains.reference[1:])),
+                     w.vec(sim.positions))

@@ -55,6 +55,21 @@ class Env:
   def physics_dt(self) -> float:
     return self.sm.physics_dt
 
+  @property
+  def reach(self) -> float:
+    """m, the arm's reach (`SimModel.reach`)."""
+    return self.sm.reach
+
+  @property
+  def dim(self) -> int:
+    """d of the task space (3)."""
+    return 3
+
+  @property
+  def dtype(self):
+    """The float dtype of the model and state."""
+    return self.sm.mx.opt.timestep.dtype
+
 
 def make_env(model_name: str = "arm3", *, physics_dt: float | None = None,
              control_dt: float = 0.04, osc: OSCConfig | None = None, noise_std: float = 0.0,

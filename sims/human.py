@@ -9,6 +9,11 @@ Three models, combined in one vmappable parameter pytree:
   (b) the paper's optimal human input, Eq. (19) second block:
       `v = -human_gain (zeta - zetabar) + human_feedforward` is the RATE of the human's force
       (`f' = v`, Eq. (16)), integrated into the applied force `f_b`;
+  (d) a partner who carries along the learned reference instead of a plan of their own
+      (`follow` = 1), with the reference's force as theirs and the same impedance:
+      `f_d = fbar + K_h (xbar + o - p_handle) + D_h (xdbar - pd_handle)` (o the handle's
+      offset from the end-effector): for recorded demonstrations, where the person's plan is
+      known only through the reference learned from them (`reference_force`);
   (c) perturbation pulses: constant forces along chosen axes during chosen intervals (Fig. 7),
       a push on the end-effector (the grip), where the wrist sensor sees it, as the person
       pushes the robot in the paper's Fig. 7.
@@ -40,6 +45,8 @@ class HumanParams(NamedTuple):
     stiffness: () N/m, K_h of model (a); damping: () N s/m, D_h.
     optimal: () in [0, 1], blend between (a) (0) and the optimal input (b) (1).
     pulse_start, pulse_end: (M,) s, perturbation intervals; pulse_force: (M, 3) N, world.
+    follow: () in [0, 1], model (a)'s plan: 0 its own bell-shaped path, 1 the learned
+      reference and its force (model (d)).
   """
 
   grasp_time: jax.Array
@@ -55,11 +62,12 @@ class HumanParams(NamedTuple):
   pulse_start: jax.Array
   pulse_end: jax.Array
   pulse_force: jax.Array
+  follow: jax.Array
 
 
 def make_human(duration: float, *, peak_height: float = 0.12, stiffness: float = 300.0,
                damping: float = 40.0, optimal: float = 0.0, pulses=(), lateral: float = 0.0,
-               dim: int = 3, dtype=jnp.float32) -> HumanParams:
+               dim: int = 3, follow: float = 0.0, dtype=jnp.float32) -> HumanParams:
   """A partner for a task of `duration` s with the demonstrations' default timing.
 
   Grasp at 25 % of the duration, carry from 30 % to 70 %, release at 78 %.
@@ -68,6 +76,7 @@ def make_human(duration: float, *, peak_height: float = 0.12, stiffness: float =
     pulses: sequence of (start s, end s, (dim,) force N) perturbations (model (c)).
     dim: d, the task's spatial dimension (3; 2 for a planar task).
     lateral: m, the plan's sideways excursion at mid-carry (`HumanParams.lateral`).
+    follow: 0 (own plan) to 1 (the learned reference, model (d)), `HumanParams.follow`.
   """
   f = lambda v: jnp.asarray(v, dtype)
   starts = f([p[0] for p in pulses]) if pulses else jnp.zeros((0,), dtype)
@@ -75,7 +84,7 @@ def make_human(duration: float, *, peak_height: float = 0.12, stiffness: float =
   forces = f([p[2] for p in pulses]) if pulses else jnp.zeros((0, dim), dtype)
   return HumanParams(f(0.25 * duration), f(0.78 * duration), f(0.06 * duration),
                      f(0.30 * duration), f(0.70 * duration), f(peak_height), f(lateral),
-                     f(stiffness), f(damping), f(optimal), starts, ends, forces)
+                     f(stiffness), f(damping), f(optimal), starts, ends, forces, f(follow))
 
 
 def sample_humans(key: jax.Array, n: int, duration: float, *, height=(0.08, 0.16),
@@ -220,6 +229,24 @@ def path_force(h: HumanParams, t, p_handle, v_handle, p0, p1) -> jax.Array:
   """Model (a): (d,) impedance force toward the plan from handle position p0 to p1."""
   p, v = bell_path(t, h.path_start, h.path_end, p0, p1, h.peak_height, h.lateral)
   return h.stiffness * (p - p_handle) + h.damping * (v - v_handle)
+
+
+def reference_force(h: HumanParams, reference, p_handle, v_handle, offset) -> jax.Array:
+  """Model (d): (d,) the partner carrying along the reference (3d,) `[xbar; xdbar; fbar]`
+  of the control step: `fbar + K_h (xbar + offset - p_handle) + D_h (xdbar - v_handle)`."""
+  d = p_handle.shape[-1]
+  xbar, xdbar, fbar = reference[:d], reference[d:2 * d], reference[2 * d:3 * d]
+  return fbar + h.stiffness * (xbar + offset - p_handle) + h.damping * (xdbar - v_handle)
+
+
+def carry_force(h: HumanParams, t, p_handle, v_handle, p0, p1, reference=None, offset=0.0):
+  """Model (a) (own plan from p0 to p1) blended with model (d) by `h.follow`: (d,) N.
+  `reference` (3d,): the control step's `[xbar; xdbar; fbar]` (None: model (a) only)."""
+  f_a = path_force(h, t, p_handle, v_handle, p0, p1)
+  if reference is None:
+    return f_a
+  f_d = reference_force(h, reference, p_handle, v_handle, offset)
+  return (1.0 - h.follow) * f_a + h.follow * f_d
 
 
 def optimal_rate(human_gain, human_feedforward, zeta, reference) -> jax.Array:

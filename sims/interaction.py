@@ -55,12 +55,13 @@ def gravity_torque(state: StepState) -> jax.Array:
 
 
 def partner(state: StepState, human: human_lib.HumanParams, t: jax.Array, grip, target_pos,
-            f_b: jax.Array):
+            f_b: jax.Array, reference: jax.Array | None = None):
   """The partner's active force at the handle (beyond holding their share).
 
   Args:
     grip: `human.update_grip`'s pair so far. target_pos: (3,) x^T. f_b: (3,) the
-      integrated optimal input of model (b).
+      integrated optimal input of model (b). reference: (9,) the control step's reference,
+      for a partner who follows it (`human.carry_force`; None: own plan only).
 
   Returns:
     (f_h (3,) N, the updated grip).
@@ -71,7 +72,7 @@ def partner(state: StepState, human: human_lib.HumanParams, t: jax.Array, grip, 
   grip = human_lib.update_grip(human, t, grip, p_h, ee.x)
   goal = human_lib.partner_goal(target_pos, grip, p_h, ee.x,
                                 keep_orientation=sm.hold_orientation)
-  f_a = human_lib.path_force(human, t, p_h, v_h, grip[0], goal)
+  f_a = human_lib.carry_force(human, t, p_h, v_h, grip[0], goal, reference, goal - target_pos)
   return human_lib.applied_force(human, t, f_a, f_b), grip
 
 

@@ -47,7 +47,7 @@ def views(traj, metrics, reference, human, *, n_new: int, axes, n_push: int,
     push_dev[a] = np.concatenate([dev[a][None], frames])
     sensed[a] = np.concatenate([(pushed.f - nominal.f)[None],
                                 traj.f[first:first + n_push] - traj.f[:n_push]])
-  return dict(times=t, positions=traj.x[:n_new],
+  return dict(times=t, positions=traj.x[:n_new], forces=traj.f[:n_new],
               metrics=jax.tree.map(lambda v: np.asarray(v)[:n_new], metrics),
               per_step={"tracking_error": track[:n_new],
                         "command": np.linalg.norm(traj.u[:n_new], axis=-1)},

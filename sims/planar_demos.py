@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sims import human as human_lib
-from sims.planar import rot2
+from sims.tasks import rot2
 from tpgmm_jax.frames import task_frames
 
 PHASES = dict(approach_end=0.22, grasp=0.25, carry_start=0.30, carry_mid=0.50,
@@ -51,9 +51,9 @@ class PlanarDemos(NamedTuple):
 
 
 def sample_frames(key: jax.Array, n: int, n_frames: int = 2, *, spread: float = 0.05,
-                  angle: float = 0.3, dtype=jnp.float32):
-  """n frame sets: S near (0, 0), T near (0.4, 0.05), V near (0.2, 0.15) m, each offset
-  uniformly by +-spread m per axis and turned by a uniform +-angle rad.
+                  angle: float = 0.3, scale: float = 1.0, dtype=jnp.float32):
+  """n frame sets: S near (0, 0), T near (0.4, 0.05), V near (0.2, 0.15) m, times `scale`,
+  each offset uniformly by +-spread * scale m per axis and turned by a uniform +-angle rad.
 
   Returns:
     origins (n, P, 2), rotations (n, P, 2, 2).
@@ -61,19 +61,20 @@ def sample_frames(key: jax.Array, n: int, n_frames: int = 2, *, spread: float = 
   if n_frames not in (2, 3):
     raise ValueError(f"n_frames: expected 2 (S, T) or 3 (S, T, V), got {n_frames}")
   k1, k2 = jax.random.split(key)
-  nominal = jnp.asarray([[0.0, 0.0], [0.4, 0.05], [0.2, 0.15]][:n_frames], dtype)
-  origins = nominal + jax.random.uniform(k1, (n, n_frames, 2), dtype, -spread, spread)
+  nominal = scale * jnp.asarray([[0.0, 0.0], [0.4, 0.05], [0.2, 0.15]][:n_frames], dtype)
+  origins = nominal + scale * jax.random.uniform(k1, (n, n_frames, 2), dtype, -spread, spread)
   return origins, rot2(jax.random.uniform(k2, (n, n_frames), dtype, -angle, angle))
 
 
-def plan(t, origins, rotations, duration, height, shift):
+def plan(t, origins, rotations, duration, height, shift, scale=1.0):
   """Position (2,) and velocity (2,) of the plan at time t (s) for one demonstration's
-  frames (P, 2), (P, 2, 2); `height` m, `shift` s (every phase time moved by it)."""
+  frames (P, 2), (P, 2, 2); `height` m, `shift` s (every phase time moved by it); the
+  approach and retreat offsets (O_APP, O_RET) times `scale`."""
   f = {k: v * duration + shift for k, v in PHASES.items()}
   zero = jnp.zeros((), origins.dtype)
   x_s, x_t = origins[0], origins[1]
-  pre = x_s + rotations[0] @ jnp.asarray(O_APP, origins.dtype)
-  post = x_t + rotations[1] @ jnp.asarray(O_RET, origins.dtype)
+  pre = x_s + rotations[0] @ (scale * jnp.asarray(O_APP, origins.dtype))
+  post = x_t + rotations[1] @ (scale * jnp.asarray(O_RET, origins.dtype))
   p1, v1 = human_lib.bell_path(t, zero, f["approach_end"], pre, x_s, zero)
   if origins.shape[0] >= 3:
     pa, va = human_lib.bell_path(t, f["carry_start"], f["carry_mid"], x_s, origins[2], zero)
@@ -88,10 +89,10 @@ def plan(t, origins, rotations, duration, height, shift):
           jnp.where(retreat, v3, jnp.where(carry, v2, v1)))
 
 
-def _one(origins, rotations, height, shift, key, times, duration, mass, drag, noise):
+def _one(origins, rotations, height, shift, key, times, duration, mass, drag, noise, scale):
   def at(t):
-    p, v = plan(t, origins, rotations, duration, height, shift)
-    a = jax.jacfwd(lambda s: plan(s, origins, rotations, duration, height, shift)[1])(t)
+    p, v = plan(t, origins, rotations, duration, height, shift, scale)
+    a = jax.jacfwd(lambda s: plan(s, origins, rotations, duration, height, shift, scale)[1])(t)
     human = human_lib.make_human(duration, dim=2, dtype=origins.dtype)
     human = human._replace(grasp_time=human.grasp_time + shift,
                            release_time=human.release_time + shift)
@@ -107,29 +108,32 @@ def _one(origins, rotations, height, shift, key, times, duration, mass, drag, no
 def generate(key: jax.Array, n: int = 5, *, n_samples: int = 100, duration: float = 4.0,
              n_frames: int = 2, frames=None, height=(0.06, 0.12), timing: float = 0.05,
              mass: float = 2.0, drag: float = 10.0, noise=(1e-3, 5e-3, 0.05),
-             dtype=jnp.float32) -> PlanarDemos:
+             scale: float = 1.0, dtype=jnp.float32) -> PlanarDemos:
   """N synthetic planar demonstrations (module docstring).
 
   Args:
-    key: PRNG key. n: N. n_samples: T. duration: s. n_frames: P (2: S, T; 3: S, T, V).
-    frames: (origins (N, P, 2), rotations (N, P, 2, 2)); default `sample_frames`.
-    height: (lo, hi) m, the carry's bump (uniform; P = 2 only). timing: s, half-width of
-      the uniform shift of every phase time. mass: kg, drag: N s/m of the force model.
-    noise: std of the recorded position (m), velocity (m/s) and force (N).
+    key: PRNG key. n: N. n_samples: T. duration: s (the carry takes 0.4 of it).
+    n_frames: P (2: S, T; 3: S, T, V).
+    frames: (origins (N, P, 2), rotations (N, P, 2, 2)); default `sample_frames(...,
+      scale=scale)`.
+    height: (lo, hi) m, the carry's bump (uniform; P = 2 only), times `scale`. timing: s,
+      half-width of the uniform shift of every phase time. mass: kg, drag: N s/m of the
+      force model. noise: std of the recorded position (m), velocity (m/s) and force (N).
+    scale: the task's size relative to the nominal one (the frames S -> T: 0.4 m apart).
   """
   if n < 1 or n_samples < 2 or not duration > 0:
     raise ValueError(f"n >= 1, n_samples >= 2, duration > 0 expected; got {n}, {n_samples}, "
                      f"{duration}")
   k_f, k_h, k_s, k_n = jax.random.split(key, 4)
-  origins, rotations = frames if frames is not None else sample_frames(k_f, n, n_frames,
-                                                                       dtype=dtype)
+  origins, rotations = frames if frames is not None else sample_frames(
+      k_f, n, n_frames, scale=scale, dtype=dtype)
   origins, rotations = jnp.asarray(origins, dtype), jnp.asarray(rotations, dtype)
-  heights = jax.random.uniform(k_h, (n,), dtype, height[0], height[1])
+  heights = scale * jax.random.uniform(k_h, (n,), dtype, height[0], height[1])
   shifts = jax.random.uniform(k_s, (n,), dtype, -timing, timing)
   times = jnp.arange(n_samples, dtype=dtype) * (duration / n_samples)
-  data = jax.vmap(_one, in_axes=(0, 0, 0, 0, 0, None, None, None, None, None))(
+  data = jax.vmap(_one, in_axes=(0, 0, 0, 0, 0) + (None,) * 6)(
       origins, rotations, heights, shifts, jax.random.split(k_n, n), times, duration, mass,
-      drag, noise)
+      drag, noise, scale)
   a, b = jax.vmap(task_frames)(origins, rotations)
   return PlanarDemos(data, a, b, origins, rotations, heights, shifts)
 

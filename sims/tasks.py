@@ -19,13 +19,14 @@ from tpgmm_jax import _validate
 
 
 class Task(NamedTuple):
-  """Start and target frames (batched: a leading B axis on every field).
+  """Start and target frames (batched: a leading B axis on every field); d the task's
+  spatial dimension (3 for the arms, 2 for the planar robot).
 
   Attributes:
-    start_pos: (3,) m, world position of the end-effector at pickup (x^S).
-    start_rot: (3, 3) orientation of frame S (a rotation about z).
-    target_pos: (3,) m, world position at release (x^T).
-    target_rot: (3, 3) orientation of frame T.
+    start_pos: (d,) m, position of the end-effector at pickup (x^S).
+    start_rot: (d, d) orientation of frame S (the arms: a rotation about z).
+    target_pos: (d,) m, position at release (x^T).
+    target_rot: (d, d) orientation of frame T.
   """
 
   start_pos: jax.Array
@@ -40,6 +41,22 @@ def rot_z(angle: jax.Array) -> jax.Array:
   z, o = jnp.zeros_like(angle), jnp.ones_like(angle)
   return jnp.stack([jnp.stack([c, -s, z], -1), jnp.stack([s, c, z], -1),
                     jnp.stack([z, z, o], -1)], -2)
+
+
+def rot2(angle) -> jax.Array:
+  """(..., 2, 2) planar rotations by `angle` (...,) rad."""
+  c, s = jnp.cos(angle), jnp.sin(angle)
+  return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
+
+
+def turn(angle, d: int) -> np.ndarray:
+  """(..., d, d) the task's turns by `angle` (...,) rad (numpy): in the plane (d = 2), about
+  the vertical z (d = 3)."""
+  angle = np.asarray(angle, np.float64)
+  c, s = np.cos(angle), np.sin(angle)
+  r = np.zeros(angle.shape + (d, d)) + np.eye(d)
+  r[..., 0, 0], r[..., 0, 1], r[..., 1, 0], r[..., 1, 1] = c, -s, s, c
+  return r
 
 
 def nominal_start(sm: SimModel) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The planar robot (`sims.planar`) against MuJoCo C, its OSC against Eq. (16), and planar
+"""The planar robot (`sims.robots.planar`) against MuJoCo C, its OSC against Eq. (16), and planar
 demonstrations end to end: synthetic demos from known frames (P = 2 and 3) -> EM -> product ->
 GMR -> gains (D = 7) -> closed-loop MJX rollouts land where the new frames put them."""
 
@@ -10,7 +10,8 @@ import pytest
 
 import sims
 import tpgmm_jax as tg
-from sims import human as human_lib, planar, planar_demos
+from sims import human as human_lib, planar_demos
+from sims.robots import planar
 from tpgmm_jax.frames import task_frames
 
 DURATION, N_SAMPLES, CONTROL_DT = 4.0, 100, 0.01
@@ -26,7 +27,7 @@ def test_step_matches_mujoco_c():
   d_c.ctrl[:] = tau
   d_c.xfrc_applied[1, [0, 2]] = f_h
   mujoco.mj_step(m, d_c)
-  d = mjx_data = sims.planar.mjx.make_data(env.mx)
+  d = mjx_data = planar.mjx.make_data(env.mx)
   d = mjx_data.replace(qpos=jnp.array([0.1, -0.2]), qvel=jnp.array([0.3, 0.05]))
   d = planar.mjx.fwd_velocity(env.mx, planar.mjx.fwd_position(env.mx, d))
   out = planar.step(env, d, jnp.asarray(tau), jnp.asarray(f_h))
@@ -88,8 +89,8 @@ def _reproduce(n_frames, k, n_demos):
   humans = [sims.make_human(DURATION, dim=2, peak_height=float(h), dtype=dtype)
             for h in heights]
   humans = jax.tree.map(lambda *x: jnp.stack(x), *humans)
-  tasks = planar.Task(origins[:, 0], rotations[:, 0], origins[:, 1], rotations[:, 1])
-  res = planar.rollout_batch(env, gains._replace(riccati=None, converged=None), tasks, humans,
+  tasks = sims.Task(origins[:, 0], rotations[:, 0], origins[:, 1], rotations[:, 1])
+  res = sims.rollout_batch(env, gains._replace(riccati=None, converged=None), tasks, humans,
                              jax.random.split(jax.random.PRNGKey(2), 3),
                              compiler_options=sims.FAST_COMPILE)
   del duration
@@ -122,85 +123,65 @@ def test_planar_reproduction_lands_where_the_new_frames_put_it(n_frames, k, n_de
   np.testing.assert_array_less(np.linalg.norm(x[:, at(0.27)] - o[:, 0], axis=-1), 0.015)
 
 
-def test_planar_npz_through_the_experiment_stages(tmp_path):
-  """An .npz of planar demos with three frames (D = 7, P = 3) read by `experiments.data`,
-  then EM, `planar_sim.new_frames` / `controllers` / `simulate` and the paper's figures."""
-  from experiments import data as data_lib, paper_checks
-  from sims import planar_sim
-  planar_demos.to_npz(planar_demos.generate(jax.random.PRNGKey(4), 12, n_samples=N_SAMPLES,
-                                            duration=DURATION, n_frames=3), tmp_path / "d.npz")
-  demos = data_lib.from_npz(str(tmp_path / "d.npz"))
-  assert demos.spatial_dim == 2 and demos.A.shape[1] == 3
-  X = tg.to_frames(*(jnp.asarray(a, jnp.float32) for a in (demos.data, demos.A, demos.b)))
-  model, _ = tg.fit(X, tg.init_time_slices(X, 10, reg=1e-4), reg=1e-4, tol=1e-6,
-                    max_iter=100)
-  o_demo, r_demo = demos.frame_poses()
-  origins, rotations = planar_sim.new_frames(jax.random.PRNGKey(5), o_demo, r_demo, 3, 0.03,
-                                             0.2)
-  times = np.arange(int(np.floor(float(demos.data[0, -1, 0]) / CONTROL_DT)) + 1) * CONTROL_DT
-  _, _, gains = planar_sim.controllers(model, origins, rotations, times, 0.01 * np.eye(4),
-                                       dt=CONTROL_DT, cov_floor=(1e-4, 1e-3, 0.25),
-                                       compiler_options=sims.FAST_COMPILE)
-  env = planar.make_env(control_dt=CONTROL_DT)
-  sim = planar_sim.simulate(env, origins, rotations, gains, jax.random.PRNGKey(6),
-                            compiler_options=sims.FAST_COMPILE)
-  m = sim["metrics"]
-  assert bool(np.all(m.finite)) and sim["positions"].shape == (3, len(times), 2)
-  np.testing.assert_array_less(m.placement_error, 0.02)
-  assert set(sim["deviations"]) == {1, 2}
-  pushed = np.max(np.abs(sim["deviations"][1][:, 0])) + np.max(np.abs(sim["deviations"][2][:, 1]))
-  assert pushed > 0.0  # the pulses moved the robot (the figures below need both runs)
-  figs = paper_checks.stiffness_figures(times, np.asarray(gains.stiffness))
-  figs |= paper_checks.deviation_figures(sim["deviations"])
-  assert set(figs) == set(paper_checks.CLAIMS)
-  assert figs["fig6_begin_x2x3_over_x1"].shape == (4,)
-  assert np.all(np.isfinite(figs["fig6_carry_x1_over_x2x3"]))
-
-
 def test_planar_to_world_keeps_the_action():
-  from sims import planar_sim
   rng = np.random.default_rng(0)
-  r = np.asarray(planar.rot2(jnp.asarray(rng.uniform(-1, 1, 5))), np.float64)
+  r = np.asarray(sims.tasks.rot2(jnp.asarray(rng.uniform(-1, 1, 5))), np.float64)
   v = rng.normal(size=(5, 2))
-  lhs = planar_sim.to_world(np.einsum("nij,nj->ni", r, v))
-  rhs = np.einsum("nij,nj->ni", planar_sim.to_world_rotation(r), planar_sim.to_world(v))
+  lhs = planar.to_world(np.einsum("nij,nj->ni", r, v))
+  rhs = np.einsum("nij,nj->ni", planar.to_world_rotation(r), planar.to_world(v))
   np.testing.assert_allclose(lhs, rhs, atol=1e-12)
-  w = planar_sim.to_world_rotation(r)
+  w = planar.to_world_rotation(r)
   np.testing.assert_allclose(w @ np.swapaxes(w, -1, -2), np.broadcast_to(np.eye(3), w.shape),
                              atol=1e-12)
   np.testing.assert_allclose(np.linalg.det(w), 1.0, atol=1e-12)
 
 
 def test_planar_npz_runs_the_paper_experiment_from_the_cli(tmp_path, capsys, monkeypatch):
-  """`python -m experiments run paper` on a D = 7, P = 3 .npz with `rollout.robot = planar`:
-  EM, product, GMR, gains and closed-loop planar rollouts, metrics and the paper's claims."""
+  """`python -m experiments run paper --figures` on a slow D = 7, P = 3 .npz (0.4 m in 4 s)
+  with `rollout.robot = planar`, two demonstrations held out and reproduced on their own
+  frames: physical bounds, the held-out report against the known trajectories, the
+  recording read back, the figures written; keys another robot's are refused by name."""
   import json
   from experiments.__main__ import main
+  from tests.test_experiments_record import read_entities
   monkeypatch.setenv("TPGMM_JAX_CACHE", "off")
   planar_demos.to_npz(planar_demos.generate(jax.random.PRNGKey(4), 12, n_samples=N_SAMPLES,
-                                            duration=DURATION, n_frames=3), tmp_path / "d.npz")
+                                            duration=10.0, n_frames=3), tmp_path / "d.npz")
   sets = ["experiment.fast_compile=true", "demos.source=npz", f"demos.path={tmp_path / 'd.npz'}",
-          "rollout.robot=planar", "record.enabled=false", "model.n_components=10",
-          "rollout.n_rollouts=3", "perturbation.n_frames=2"]
-  argv = ["run", "paper", "--out", str(tmp_path / "out"), "--quiet"]
+          "rollout.robot=planar", "model.n_components=8", "control.shape=[1, 1]",
+          "perturbation.axes=[1, 2]", "perturbation.n_frames=1", "demos.heldout=[0, 1]",
+          "record.n_sample=2"]
+  argv = ["run", "paper", "--out", str(tmp_path / "out"), "--quiet", "--figures"]
   for s in sets:
     argv += ["--set", s]
   assert main(argv) == 0, capsys.readouterr().err
   out = capsys.readouterr().out
   assert "the paper's claims over the run's reproductions" in out
   m = json.loads((tmp_path / "out" / "metrics.json").read_text())
-  assert m["rollouts_not_finite"] == 0 and m["riccati_failed"] == 0
-  assert m["placement_error"]["max"] < 0.02
-  assert m["paper_claims"]["fig6_carry_x1_over_x2x3"]["n"] == 4
-  assert m["paper_claims"]["fig7_mid_deviation_x3_over_x1"]["n"] == 3
-  assert set(m["paper_checks"]) == set(["fig6_begin_x2x3_over_x1", "fig6_end_x2x3_over_x1",
-                                        "fig6_carry_x1_over_x2x3",
-                                        "fig7_mid_deviation_x3_over_x1"])
-  # the planar robot takes recorded demonstrations; its recording is not written
-  for bad, key in ((["demos.source=sim"], "demos.source"), (["record.enabled=true"],
-                                                           "record.enabled")):
-    argv2 = [a for a in argv]
-    for s in bad:
-      argv2 += ["--set", s]
-    assert main(argv2) != 0
-    assert key in capsys.readouterr().err
+  assert m["rollouts_not_finite"] == 0 and m["riccati_failed"] == 0 and m["frames"] == "heldout"
+  assert m["n_rollouts"] == 2 and m["n_demos"] == 10  # two held out of twelve
+  assert m["tracking_error"]["max"] < 0.01 and m["saturation"]["max"] < 0.01
+  assert m["peak_force"]["max"] < 30.0 and m["placement_error"]["max"] < 0.02
+  # the robot's size from the data: the generator's 2 kg felt through the engagement ramps
+  assert 1.4 < m["robot"]["mass_kg"] < 2.2 and m["robot"]["force_limit_n"] < 60.0
+  h = m["heldout"]
+  assert h["indices"] == [0, 1] and [r["index"] for r in h["per_demo"]] == [0, 1]
+  for which in ("reference", "executed"):  # the known trajectories: 1 mm, 5 mm/s, 0.05 N noise
+    assert h["max"][which]["position_rmse"] < 0.02
+    assert h["max"][which]["final_position_error"] < 0.03
+    assert h["max"][which]["force_rmse"] < 0.6
+  run_dir = next((tmp_path / "out").rglob("recording.rrd")).parent
+  entities = read_entities(run_dir / "recording.rrd")
+  for e in ("/world/demos/demo_0", "/world/nominal/reference", "/world/heldout/demo_1/executed",
+            "/plots/perturbation/push_x3/deviation", "/world/robot/links/carriage",
+            "/plots/gains/stiffness"):
+    assert e in entities, e
+  for png in ("fig3_frames", "fig5_reproductions", "fig6_gains", "fig7_perturbations",
+              "heldout"):
+    assert (run_dir / f"{png}.png").stat().st_size > 1000
+  # keys of the arms' (or counting their axes) are refused, naming the key and the robot
+  for bad in ("demos.source=sim", "rollout.force_feedback=tared", "control.shape=[1, 1, 1]",
+              "rollout.object_mass=2", "perturbation.axes=[1, 3]"):
+    assert main(argv + ["--set", bad]) != 0
+    err = capsys.readouterr().err
+    assert bad.split("=")[0] in err and "planar" in err, err
