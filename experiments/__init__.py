@@ -23,9 +23,10 @@ FAST_COMPILE_OPTIONS = (("xla_backend_optimization_level", 0),
                         ("xla_llvm_disable_expensive_passes", True))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=64)
 def jit(fn, *, fast_compile: bool = False, static_argnames: tuple[str, ...] = ()):
-  """`jax.jit(fn)`, with the fast-compile XLA options when asked; cached per arguments."""
+  """`jax.jit(fn)`, with the fast-compile XLA options when asked; cached per arguments (the
+  64 most recent: a long-lived process does not keep every program it ever compiled)."""
   import jax
   options = dict(FAST_COMPILE_OPTIONS) if fast_compile else None
   return jax.jit(fn, static_argnames=static_argnames, compiler_options=options)

@@ -24,6 +24,7 @@ import importlib
 import json
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -252,6 +253,7 @@ def run(config_or_path, overrides=(), out=None, *, figures: bool = False, spawn:
   Raises:
     ConfigError: a config or input problem (before anything is computed or written), one
       found later (then nothing is left in `out`), or another run writing into `out`.
+    KeyboardInterrupt: Ctrl-C, raised within a fraction of a second (`interruptible`).
   """
   from tpgmm_jax import runtime
   config, config_name = load_config(config_or_path, overrides)
@@ -264,14 +266,46 @@ def run(config_or_path, overrides=(), out=None, *, figures: bool = False, spawn:
     except OSError as e:
       raise ConfigError(f"--log: {str(log)!r} cannot be written ({e.strerror})") from None
   runtime.setup()
-  with _fast_compile_flags(config), jax_settings(config), outputs.staged(out_dir) as stage:
-    progress = Progress(quiet=quiet, log=log)
+  progress = Progress(quiet=quiet, log=log)
+
+  def work():
+    with _fast_compile_flags(config), jax_settings(config), outputs.staged(out_dir) as stage:
+      try:
+        est = check_size(config, duration, progress)
+        return _run(config, name, stage, out_dir, progress, spawn, connect, figures, est)
+      finally:
+        progress.close()
+
+  return interruptible(work, progress)
+
+
+def interruptible(fn, progress: Progress):
+  """`fn()`, in a worker thread when called from the main thread, so that Ctrl-C returns at
+  once: the run's staging folder and lock are removed (`out` left as it was), the run is
+  cancelled (its thread stops at its next stage boundary or chunk, `progress.Cancelled`;
+  XLA cannot be interrupted mid-computation) and KeyboardInterrupt is raised here."""
+  if threading.current_thread() is not threading.main_thread():
+    return fn()
+  result = {}
+
+  def target():
     try:
-      est = check_size(config, duration, progress)
-      metrics = _run(config, name, stage, out_dir, progress, spawn, connect, figures, est)
-    finally:
-      progress.close()
-  return metrics
+      result["value"] = fn()
+    except BaseException as e:  # re-raised in the caller's thread
+      result["error"] = e
+
+  worker = threading.Thread(target=target, name="tpgmm-run", daemon=True)
+  worker.start()
+  try:
+    while worker.is_alive():
+      worker.join(0.1)
+  except KeyboardInterrupt:
+    progress.cancel()
+    outputs.abandon()
+    raise
+  if "error" in result:
+    raise result.pop("error")
+  return result["value"]
 
 
 def _run(config, name, stage, out_dir, progress, spawn, connect, figures, est) -> dict:

@@ -20,6 +20,9 @@ from experiments.config import Config, ConfigError
 
 BASE_BYTES = 1.4e9  # the process with jax, MuJoCo and the compiled programs
 BYTES_PER_LANE_STEP = 3.3e3  # float32; a lane's trajectory, gains and temporaries per step
+# A sweep's or tune's lane keeps no trajectory: its gains (about 150 numbers a step, the
+# Riccati solution included) and the rollout's carry; from the arrays' sizes, not measured.
+BATCH_BYTES_PER_LANE_STEP = 0.8e3
 S_PER_PHYSICS_STEP = 63e-6  # one lane's physics step (MJX on the CPU), s
 S_PER_CONTROLLER_STEP = 0.33e-3  # one frame set's GMR and CARE at one control step, s
 COMPILE_S = 45.0  # the teacher's, the controllers' and the rollouts' compiles
@@ -64,7 +67,8 @@ def estimate(config: Config, duration: float, n_devices: int = 1) -> Estimate:
     lanes = ro.n_rollouts + 1 + axes + n_push * axes
     rollouts, frame_sets, key = lanes, ro.n_rollouts + 1, "rollout.n_rollouts"
   width = 2 if config.experiment.dtype == "float64" else 1
-  memory = BASE_BYTES + width * BYTES_PER_LANE_STEP * lanes * steps
+  per_step = BATCH_BYTES_PER_LANE_STEP if kind in ("sweep", "tune") else BYTES_PER_LANE_STEP
+  memory = BASE_BYTES + width * per_step * lanes * steps
   seconds = COMPILE_S + (rollouts * steps * n_sub * S_PER_PHYSICS_STEP
                          + frame_sets * steps * S_PER_CONTROLLER_STEP) / n_devices
   return Estimate(memory, seconds, lanes, rollouts, steps, key)

@@ -7,6 +7,11 @@ it ends and, while it runs, a `still running` line every `HEARTBEAT_S` s (every 
 the first 5 min); a bar prints a line per tenth of its work. A long compile is never silent.
 With `--quiet` nothing is drawn. `log` (a file, `--log`) gets every plain line as it is
 drawn, timestamped, quiet or not. Stage wall times are kept either way (`timings`), for the metrics.
+
+`chunks` walks a batched stage chunk by chunk with a bar of units done and its ETA (the
+sweep's and the tune's rollouts: `for lo, hi in progress.chunks("rollouts", n, size): ...`).
+`cancel()` (Ctrl-C in `experiments.run`) makes the run's thread raise `Cancelled` at its next
+stage boundary, bar update or chunk.
 """
 
 import contextlib
@@ -15,6 +20,11 @@ import threading
 import time
 
 HEARTBEAT_S = 30.0
+
+
+class Cancelled(KeyboardInterrupt):
+  """Raised in a run's thread at its next stage boundary, bar update or chunk once the run
+  was cancelled (`Progress.cancel`: Ctrl-C)."""
 
 
 def _clock(seconds: float) -> str:
@@ -38,6 +48,16 @@ class Progress:
     self.heartbeat_s = heartbeat_s
     self._log = open(log, "a", encoding="utf-8") if log is not None else None
     self._lock = threading.RLock()
+    self._cancelled = threading.Event()
+
+  def cancel(self) -> None:
+    """Asks the run to stop: `check` raises `Cancelled` from now on."""
+    self._cancelled.set()
+
+  def check(self) -> None:
+    """Raises `Cancelled` when the run was cancelled."""
+    if self._cancelled.is_set():
+      raise Cancelled()
 
   def _draw(self, text: str, end: bool = False, line: bool = True) -> None:
     """A live line on a terminal; elsewhere a plain line when `line` (or `end`)."""
@@ -70,6 +90,7 @@ class Progress:
   @contextlib.contextmanager
   def stage(self, name: str):
     """Times a block; shows `name ...` while it runs and its wall time when it ends."""
+    self.check()
     start = time.perf_counter()
     self._draw(f"{name} ...")
     done = threading.Event()
@@ -87,10 +108,27 @@ class Progress:
       elapsed = time.perf_counter() - start
       self.timings[name] = self.timings.get(name, 0.0) + elapsed
       self._draw(f"{name:<24} {elapsed:7.2f} s", end=True)
+    self.check()
 
   def bar(self, name: str, total: int) -> "Bar":
     """A counted task of `total` units; call `update` as units finish, `close` at the end."""
     return Bar(self, name, total)
+
+  def chunks(self, name: str, total: int, size: int):
+    """Yields (start, stop) of consecutive chunks of `total` units, `size` each (0: one
+    chunk), drawing a bar of the units done with its ETA as each chunk ends (on a terminal
+    live, elsewhere a line per tenth); stops with `Cancelled` between chunks once cancelled.
+
+    Example:
+      >>> for lo, hi in progress.chunks("rollouts", n, chunk_size):
+      ...   out.append(jax.block_until_ready(program(*(a[lo:hi] for a in batch))))
+    """
+    size = size or total
+    with self.bar(name, total) as bar:
+      for start in range(0, total, size):
+        stop = min(start + size, total)
+        yield start, stop
+        bar.update(stop - start)
 
   def message(self, text: str) -> None:
     """A line of information, shown only when progress is drawn (and logged)."""
@@ -116,6 +154,8 @@ class Bar:
     self.update(0)
 
   def update(self, n: int = 1, info: str = "") -> None:
+    """`n` more units done (`info`: a note after the bar); `Cancelled` once cancelled."""
+    self.progress.check()
     before = 10 * self.done // self.total
     self.done = min(self.done + n, self.total)
     filled = self.WIDTH * self.done // self.total

@@ -120,9 +120,11 @@ def test_model_saved_for_another_robot_names_model_path_and_the_robot(tmp_path, 
 
 
 def test_planar_figures_name_figures_not_record_enabled(tmp_path, capsys):
+  """A planar sweep records nothing: --figures is refused naming --figures, even with
+  record.enabled already false."""
   data, A, b = carries(d=2)
   np.savez(tmp_path / "demos.npz", data=data, A=A, b=b)
-  code, _, err = run_cli(["run", "quickstart", "--out", str(tmp_path / "out"), "--figures",
+  code, _, err = run_cli(["run", "sweep", "--out", str(tmp_path / "out"), "--figures",
                           "--set", "demos.source=npz", "--set",
                           f"demos.path={tmp_path / 'demos.npz'}", "--set",
                           "rollout.robot=planar", "--set", "record.enabled=false"], capsys)

@@ -533,3 +533,28 @@ def test_progress_ticks_a_live_stage_on_a_terminal():
   import re
   assert re.search(r"\r\033\[Kcompile +1\.[2-9]\d s\n$", text), repr(text)
   assert text.count("\n") == 1
+
+
+def test_progress_chunks_draw_units_done_with_an_eta_and_stop_when_cancelled():
+  """`Progress.chunks` (the sweep's and the tune's batched stages): a line per tenth off a
+  terminal with the units done and an ETA; cancelled, the next chunk raises `Cancelled`
+  (a KeyboardInterrupt) and no later chunk runs."""
+  import io
+  from experiments.progress import Cancelled, Progress
+  stream = io.StringIO()
+  p = Progress(stream=stream)
+  done = [hi - lo for lo, hi in p.chunks("rollouts", 10, 4)]
+  assert done == [4, 4, 2]
+  text = stream.getvalue()
+  assert "rollouts     [#########---------------] 4/10" in text and "ETA" in text
+  assert "10/10" in text and "rollouts" in p.timings
+  seen = []
+  with pytest.raises(Cancelled):
+    for lo, hi in p.chunks("rollouts", 10, 2):
+      seen.append(lo)
+      if lo == 2:
+        p.cancel()
+  assert seen == [0, 2] and issubclass(Cancelled, KeyboardInterrupt)
+  with pytest.raises(Cancelled):
+    with p.stage("after"):
+      pass

@@ -208,3 +208,40 @@ def test_readme_python_api_runs_at_the_command_lines_speed(tmp_path):
   assert float(outs["api"][0].split()[-1]) == pytest.approx(
       cli_metrics["placement_error"]["mean"], rel=1e-5)
   assert walls["api"] <= 1.5 * walls["cli"], walls
+
+
+def test_ctrl_c_in_the_python_api_returns_within_seconds(tmp_path):
+  """`experiments.run(...)` in a script: the first Ctrl-C raises KeyboardInterrupt in the
+  caller within seconds (the run's thread is cancelled, its staging folder and lock removed,
+  `out` never created), mid-compile of the teacher's rollout."""
+  import signal
+  import subprocess
+  import time
+  out, log = tmp_path / "out", tmp_path / "log.txt"
+  script = ("import signal, sys, time, experiments\n"
+            "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+            "try:\n"
+            f"  experiments.run('quickstart', overrides=['perturbation.enabled=false'], "
+            f"out={str(out)!r}, log={str(log)!r})\n"
+            "except KeyboardInterrupt:\n"
+            "  print('interrupted', flush=True)\n"
+            "  sys.stdout.flush()\n")
+  env = dict(os.environ, TPGMM_JAX_CACHE="off")
+  proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  try:
+    deadline = time.perf_counter() + 120
+    while "demonstrations ..." not in (log.read_text() if log.exists() else ""):
+      assert proc.poll() is None and time.perf_counter() < deadline, proc.stderr.read()
+      time.sleep(0.2)
+    time.sleep(2.0)
+    start = time.perf_counter()
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=30)
+    elapsed = time.perf_counter() - start
+  finally:
+    if proc.poll() is None:
+      proc.kill()
+  assert "interrupted" in stdout, stderr
+  assert elapsed < 10.0, elapsed
+  assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["log.txt"]
