@@ -214,10 +214,21 @@ class SweepConfig:
   n_devices: int = opt(0, "devices to shard over; 0 = all of the machine", lo=0)
   chunk_size: int = opt(4096, "rollouts vmapped at once per device (bounds memory); 0 = all "
                         "of a device's share at once", lo=0)
+  max_unstable: int = opt(0, "a ranked point has at most this many unstable rollouts",
+                          lo=0)
+  max_placement: float = opt(0.012, "a ranked point's mean placement error is at most this, m",
+                             lo=0.0, lo_open=True)
+  max_saturation: float = opt(0.002, "a ranked point's mean fraction of torque-saturated "
+                              "physics steps is at most this", lo=0.0, hi=1.0)
+  max_peak_force: float = opt(20.0, "a ranked point's mean peak partner force is at most "
+                              "this, N", lo=0.0, lo_open=True)
 
 
 @dataclasses.dataclass(frozen=True)
 class ObjectiveConfig:
+  kind: str = opt("weighted", "the problem: weighted (a sum of four scaled terms) | "
+                  "constrained (the partner's effort under a tracking budget and a felt-mass "
+                  "bound); experiments/objective.py", choices=("weighted", "constrained"))
   placement_scale: float = opt(0.01, "placement error that scores 1 (term (e_place / scale)^2), m",
                                lo=0.0, lo_open=True)
   tracking_scale: float = opt(0.01, "RMS tracking error that scores 1, m", lo=0.0, lo_open=True)
@@ -227,6 +238,16 @@ class ObjectiveConfig:
                            "1, m/s^2", lo=0.0, lo_open=True)
   failure_penalty: float = opt(100.0, "score of a rollout that went unstable or did not start "
                                "where asked (100: a 10 cm placement error), unitless", lo=0.0)
+  tracking_budget: float = opt(0.005, "constrained: the RMS tracking error the robot may "
+                               "reach before it is penalized, m", lo=0.0, lo_open=True)
+  placement_budget: float = opt(0.005, "constrained: the controller's share of the placement "
+                                "error (|x - xbar| at the release) allowed before it is "
+                                "penalized, m", lo=0.0, lo_open=True)
+  felt_mass_max: float = opt(4.0, "constrained: the largest felt mass 1 / (1 - K^F_ii) (mean "
+                             "while carrying, worst axis) before it is penalized, kg per kg "
+                             "of the unit-mass model", lo=1.0, lo_open=True)
+  penalty: float = opt(10.0, "constrained: weight w of the squared constraint violations",
+                       lo=0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -234,15 +255,22 @@ class TuneConfig:
   optimizer: str = opt("adam", "optax optimizer", choices=("adam", "sgd", "adamw", "lbfgs"))
   learning_rate: float = opt(0.05, "learning rate (on log R)", lo=0.0, lo_open=True)
   steps: int = opt(50, "gradient steps", lo=1)
-  parameterization: str = opt("log_diag", "how R is tuned: log_diag | cholesky",
-                              choices=("log_diag", "cholesky"))
+  parameterization: str = opt("log_diag", "how R is tuned: log_diag (constant diagonal) | "
+                              "cholesky (constant full) | time_basis (a diagonal R_t, log R_t "
+                              "on tune.n_basis Bernstein polynomials of time)",
+                              choices=("log_diag", "cholesky", "time_basis"))
+  n_basis: int = opt(4, "time_basis: J, basis functions of time per diagonal entry (1: "
+                     "constant R)", lo=1)
   n_train_frames: int = opt(64, "training start/target frame pairs", lo=1)
   n_heldout_frames: int = opt(256, "held-out frame pairs (reported against r = 0.01 I)", lo=1)
   checkpoint: bool = opt(True, "jax.checkpoint the rollout (memory for recompute)")
   n_devices: int = opt(0, "devices to shard over; 0 = all of the machine", lo=0)
-  grid_r: tuple[float, ...] = opt((0.001, 0.003, 0.01, 0.03, 0.1), "a small grid R = r I "
-                                  "evaluated beside the tuned R (its best point chosen on the "
-                                  "training frames); [] = none", lo=0.0, lo_open=True)
+  grid_r: tuple[float, ...] = opt((0.001, 0.003, 0.01, 0.03, 0.1), "the constant grid "
+                                  "R = blockdiag(r I, ratio r I) evaluated beside the tuned R "
+                                  "(its best point chosen on the training frames): r values; "
+                                  "[] = none", lo=0.0, lo_open=True)
+  grid_ratios: tuple[float, ...] = opt((1.0,), "the constant grid's R^v : R^u values",
+                                       lo=0.0, lo_open=True, min_len=1)
   step_timeout: float = opt(1800.0, "watchdog: end the run with a message when one device "
                             "call (a gradient step, compile included) takes longer, s; 0 = off",
                             lo=0.0)

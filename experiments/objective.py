@@ -1,26 +1,33 @@
-"""The objective shared by sweeps (a metric column) and tuning (the loss): config `[objective]`.
+"""The objective of sweeps (a metric column) and tuning (the loss): config `[objective]`.
 
-Per rollout, four unitless terms, each 1 when its figure equals the scale the config names:
+Two problems (`objective.kind`), per rollout, each term unitless:
 
-  J = (e_place / s_place)^2            placement error at the release, m     (s_place, m)
-    + (e_track / s_track)^2            RMS tracking error of the reference, m (s_track, m)
-    + E_human / (T_d s_force^2)        the partner's RMS active force, N      (s_force, N)
-    + E_robot / (T_d s_accel^2)        the robot's RMS command u, m/s^2        (s_accel, m/s^2)
+"weighted": a weighted sum, each term 1 when its figure equals the scale the config names,
 
-with `E_human = int |f_h|^2 dt` (N^2 s) and `E_robot = int |u|^2 dt` (m^2/s^3) as the rollout
-metrics of `sims` report them, and `T_d` (s) the rollout's duration, so that the effort terms
-are squared RMS values. A rollout that does not count (it went unstable, or its initial pose
-was not reached: `sims.rollout.valid`) scores `failure_penalty` instead of J: the mean over a
-batch is always over every rollout, never over a shrinking set of survivors. The penalty's
-default (100) is what a 10 cm placement error would score.
+  J = (e_release / s_place)^2          |x - xbar| at the release, m: the controller's share
+                                        of the placement error
+    + (e_track / s_track)^2            RMS tracking error of the reference, m
+    + E_human / (T_d s_force^2)        the partner's RMS active force, N
+    + E_robot / (T_d s_accel^2)        the robot's RMS command u, m/s^2
 
-The default scales are the task's own resolutions, chosen before any tuning: 1 cm for
-placement and tracking (the position resolution of `control.cov_floor`), 5 N for the
-partner's force (half the paper's 10 N perturbation pulse: a push a person notices) and
-5 m/s^2 for the robot's command: in Eq. (16), `xdd = u + f`, u and f act on the same unit
-mass, so a command that cancels a 5 N push is 5 m/s^2 (while carrying, u is mostly that:
-on the WAM at the paper's operating point RMS u is 7.2 m/s^2 beside an RMS wrist force of
-6.5 N and an RMS end-effector acceleration of 0.9 m/s^2).
+"constrained": the person's effort under a tracking budget and a felt-mass bound (the
+paper's Section V trade-off posed as a researcher would: make the carry easy for the
+person while the robot still follows the demonstrations and never feels heavy),
+
+  J = E_human / (T_d s_force^2)
+    + w [max(0, e_track / b_track - 1)^2 + max(0, e_release / b_place - 1)^2
+         + max(0, m_felt / m_max - 1)^2]
+
+with `m_felt` the largest, over the axes, of the mean felt mass `1 / (1 - K^F_ii)` while
+the partner holds the object (`felt_mass_carrying`) and `e_release` the controller's share
+of the placement error (|x - xbar| at the release). The squared hinges are the quadratic
+penalty of the constraints (0 where they hold, smooth at the bound).
+
+`E_human = int |f_h|^2 dt` (N^2 s) and `E_robot = int |u|^2 dt` (m^2/s^3) are the rollout
+metrics of `sims`, `T_d` (s) the rollout's duration. The reference's own miss of the target
+(`reference_miss`) does not depend on R and is reported beside J, never in it. A rollout
+that does not count (unstable, or its initial pose not reached: `counts`) scores
+`failure_penalty`: the mean over a batch is always over every rollout.
 """
 
 from typing import NamedTuple
@@ -28,25 +35,37 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-TERMS = ("placement", "tracking", "partner_force", "robot_command")
+KINDS = ("weighted", "constrained")
+TERMS = {"weighted": ("placement", "tracking", "partner_force", "robot_command"),
+         "constrained": ("partner_force", "tracking_excess", "placement_excess",
+                         "felt_mass_excess")}
 
 
 class Objective(NamedTuple):
-  """The objective's settings (each a () float; `from_config` builds it).
+  """The objective's settings (`from_config` builds it; static in jitted code).
 
   Attributes:
+    kind: "weighted" | "constrained" (module docstring).
     placement_scale: m. tracking_scale: m. force_scale: N, on the partner's RMS active force.
     accel_scale: m/s^2, on the robot's RMS commanded acceleration.
     duration: s, the rollout's length T_d (turns the effort integrals into mean squares).
     failure_penalty: unitless, the score of a rollout that does not count.
+    tracking_budget: m, b_track. placement_budget: m, b_place.
+    felt_mass_max: kg per kg of the unit-mass model, m_max.
+    penalty: w, the weight of the squared constraint violations.
   """
 
+  kind: str = "weighted"
   placement_scale: float = 0.01
   tracking_scale: float = 0.01
   force_scale: float = 5.0
   accel_scale: float = 5.0
   duration: float = 10.0
   failure_penalty: float = 100.0
+  tracking_budget: float = 0.005
+  placement_budget: float = 0.005
+  felt_mass_max: float = 4.0
+  penalty: float = 10.0
 
 
 def from_config(config, duration: float) -> Objective:
@@ -54,16 +73,24 @@ def from_config(config, duration: float) -> Objective:
   o = config.objective
   if not duration > 0:
     raise ValueError(f"duration: expected a positive rollout length in s, got {duration}")
-  return Objective(float(o.placement_scale), float(o.tracking_scale), float(o.force_scale),
-                   float(o.accel_scale), float(duration), float(o.failure_penalty))
+  return Objective(str(o.kind), float(o.placement_scale), float(o.tracking_scale),
+                   float(o.force_scale), float(o.accel_scale), float(duration),
+                   float(o.failure_penalty), float(o.tracking_budget),
+                   float(o.placement_budget), float(o.felt_mass_max), float(o.penalty))
 
 
 def describe(obj: Objective) -> str:
   """J in one line, with the scales (for reports)."""
-  return (f"J = (placement / {obj.placement_scale:g} m)^2 + (tracking / "
+  tail = (f" per rollout over {obj.duration:g} s; {obj.failure_penalty:g} for a failed "
+          f"rollout; mean over all")
+  if obj.kind == "constrained":
+    return (f"J = (partner RMS force / {obj.force_scale:g} N)^2 + {obj.penalty:g} "
+            f"[max(0, tracking / {obj.tracking_budget:g} m - 1)^2 + max(0, release tracking / "
+            f"{obj.placement_budget:g} m - 1)^2 + max(0, felt mass / {obj.felt_mass_max:g} - "
+            f"1)^2]" + tail)
+  return (f"J = (release tracking / {obj.placement_scale:g} m)^2 + (tracking / "
           f"{obj.tracking_scale:g} m)^2 + (partner RMS force / {obj.force_scale:g} N)^2 + "
-          f"(robot RMS acceleration / {obj.accel_scale:g} m/s^2)^2 per rollout over "
-          f"{obj.duration:g} s; {obj.failure_penalty:g} for a failed rollout; mean over all")
+          f"(robot RMS acceleration / {obj.accel_scale:g} m/s^2)^2" + tail)
 
 
 def _get(metrics, name: str):
@@ -71,16 +98,43 @@ def _get(metrics, name: str):
   return metrics[name] if isinstance(metrics, dict) else getattr(metrics, name)
 
 
-def terms(metrics, obj: Objective) -> dict:
-  """The four terms of J (module docstring) by name (TERMS), each (B,) or ().
+def felt_mass_carrying(force_gain, times, human) -> jax.Array:
+  """(d,) the mean, over the control steps at which the partner fully holds the object,
+  of the felt mass `1 / (1 - K^F_ii)` along each axis (`tpgmm_jax.felt_mass`, Eq. (16)).
 
   Args:
-    metrics: `sims.Metrics`, or a dict with at least its four fields used here.
+    force_gain: (T, d, d) K^F. times: (T,) s. human: `sims.HumanParams` of the rollout
+      (the window is `[grasp + ramp, release - ramp]`).
   """
+  kf = jnp.diagonal(force_gain, axis1=-2, axis2=-1)
+  felt = 1.0 / jnp.maximum(1.0 - kf, 1e-3)
+  times = jnp.asarray(times, felt.dtype)
+  w = ((times >= human.grasp_time + human.ramp)
+       & (times <= human.release_time - human.ramp)).astype(felt.dtype)
+  return jnp.sum(w[:, None] * felt, axis=0) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def terms(metrics, obj: Objective) -> dict:
+  """The terms of J (module docstring) by name (`TERMS[obj.kind]`), each (B,) or ().
+
+  Args:
+    metrics: `sims.Metrics`, or a dict with at least the fields used here ("constrained":
+      also `felt_mass`, (B, d) or (d,), `felt_mass_carrying`).
+  """
+  partner = _get(metrics, "human_effort") / (obj.duration * obj.force_scale ** 2)
+  if obj.kind == "constrained":
+    felt = jnp.max(jnp.asarray(_get(metrics, "felt_mass")), axis=-1)
+    hinge = lambda x: jnp.square(jnp.maximum(x - 1.0, 0.0))  # noqa: E731
+    return {"partner_force": partner,
+            "tracking_excess": obj.penalty * hinge(_get(metrics, "tracking_error")
+                                                   / obj.tracking_budget),
+            "placement_excess": obj.penalty * hinge(_get(metrics, "release_tracking")
+                                                    / obj.placement_budget),
+            "felt_mass_excess": obj.penalty * hinge(felt / obj.felt_mass_max)}
   return {
-      "placement": jnp.square(_get(metrics, "placement_error") / obj.placement_scale),
+      "placement": jnp.square(_get(metrics, "release_tracking") / obj.placement_scale),
       "tracking": jnp.square(_get(metrics, "tracking_error") / obj.tracking_scale),
-      "partner_force": _get(metrics, "human_effort") / (obj.duration * obj.force_scale ** 2),
+      "partner_force": partner,
       "robot_command": _get(metrics, "robot_effort") / (obj.duration * obj.accel_scale ** 2),
   }
 
@@ -90,25 +144,60 @@ def counts(metrics) -> jax.Array:
   return jnp.asarray(_get(metrics, "finite")) & jnp.asarray(_get(metrics, "ik_ok"))
 
 
+def _used(kind: str) -> tuple:
+  if kind == "constrained":
+    return ("tracking_error", "release_tracking", "human_effort", "felt_mass")
+  return ("release_tracking", "tracking_error", "human_effort", "robot_effort")
+
+
+def safe_terms(metrics, obj: Objective) -> tuple[dict, jax.Array]:
+  """The terms of J per rollout (`terms`), 0 where the rollout does not count, and which
+  rollouts count ((B,) or () bool: stable, started where asked, finite figures).
+
+  The double select: a failed rollout's figures are replaced before the terms are computed,
+  so their NaN or infinite partials never meet the zero cotangent (0 * NaN = NaN).
+
+  Raises:
+    ValueError: `kind` unknown, or "constrained" without `felt_mass` in the metrics.
+  """
+  if obj.kind not in KINDS:
+    raise ValueError(f"objective.kind: expected one of {KINDS}, got {obj.kind!r}")
+  if obj.kind == "constrained" and not (isinstance(metrics, dict) and "felt_mass" in metrics):
+    raise ValueError("objective.kind: 'constrained' needs the felt mass of the rollout's "
+                     "gains (metrics['felt_mass'], experiments.evaluation.rollout_figures)")
+  values = {name: jnp.asarray(_get(metrics, name)) for name in _used(obj.kind)}
+  ok = counts(metrics)
+  for name, v in values.items():
+    finite = jnp.isfinite(v)
+    ok = ok & (jnp.all(finite, axis=-1) if name == "felt_mass" else finite)
+  safe = {name: jnp.where(ok[..., None] if name == "felt_mass" else ok, v, jnp.ones_like(v))
+          for name, v in values.items()}
+  return {k: jnp.where(ok, v, 0.0) for k, v in terms(safe, obj).items()}, ok
+
+
 def per_rollout(metrics, obj: Objective) -> jax.Array:
   """J of each rollout, `failure_penalty` where the rollout does not count.
 
   Args:
-    metrics: `sims.Metrics` (fields (B,) or () for one rollout).
+    metrics: `sims.Metrics` or a dict (fields (B,) or () for one rollout; see `terms`).
     obj: the Objective.
 
   Returns:
     (B,) (or ()) finite values. A failed rollout's gradient is exactly 0: the penalty is a
-    constant, and neither its metrics' NaN partials (the select below) nor those of the
-    frozen lane's physics (`sims.rollout`) reach the gradient.
+    constant, and neither its metrics' NaN partials (`safe_terms`) nor those of the frozen
+    lane's physics (`sims.rollout`) reach the gradient.
   """
-  used = ("placement_error", "tracking_error", "human_effort", "robot_effort")
-  values = {name: jnp.asarray(_get(metrics, name)) for name in used}
-  ok = counts(metrics)
-  for v in values.values():
-    ok = ok & jnp.isfinite(v)
-  # The double select: a failed rollout's metrics are replaced before J is computed, so
-  # their NaN or infinite partials never meet the zero cotangent (0 * NaN = NaN).
-  safe = {name: jnp.where(ok, v, jnp.zeros_like(v)) for name, v in values.items()}
-  j = sum(terms(safe, obj).values())
+  parts, ok = safe_terms(metrics, obj)
+  j = sum(parts.values())
   return jnp.where(ok, j, jnp.asarray(obj.failure_penalty, j.dtype))
+
+
+def batch_value(metrics, obj: Objective, weights=None) -> jax.Array:
+  """() the mean of J over a batch, with each term's mean weighted by `weights` (n_terms,)
+  in `TERMS[obj.kind]`'s order (None: ones, the mean of `per_rollout`). `weights` = a unit
+  vector gives one term's mean, whose gradient is that term's: J = sum of the terms' means
+  + failure_penalty x the failed fraction (a constant)."""
+  parts, ok = safe_terms(metrics, obj)
+  means = jnp.stack([jnp.mean(parts[k]) for k in TERMS[obj.kind]])
+  w = jnp.ones_like(means) if weights is None else jnp.asarray(weights, means.dtype)
+  return jnp.dot(w, means) + obj.failure_penalty * jnp.mean(1.0 - ok.astype(means.dtype))

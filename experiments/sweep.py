@@ -1,27 +1,30 @@
-"""The `sweep` experiment: a grid over the cost weights R and the number of components K.
+"""The `sweep` experiment: what R and K do to precision, effort and compliance.
 
 Grid: every combination of `sweep.n_components` (K), `sweep.r_scales` (r), `sweep.ratios`
 (R^v : R^u) and `sweep.shapes` (the relative diagonal along x1, x2, x3), with
-`R = blockdiag(r diag(shape), ratio r diag(shape))` (Eq. (18)). Each of the G grid points is
-evaluated on `sweep.n_rollouts` = B closed-loop rollouts with randomized new start/target
-frames and sampled partners; the same B frames, partners and noise keys serve every grid point
-(common random numbers: differences between grid points are not blurred by different draws).
+`R = blockdiag(r diag(shape), ratio r diag(shape))` (Eq. (18), `tg.r_blockdiag`). Each of
+the G points is evaluated on `sweep.n_rollouts` = B closed-loop rollouts for randomized new
+start/target frames, with the partners of the `paper` run (they follow the learned
+reference, `evaluation.following_partners`), and on `perturbation.n_frames` of them pushed
+as in Fig. 7 along each `perturbation.axes`. The same frames, partners and noise serve
+every point (common random numbers).
 
-One compiled program does it all: the TP-GMMs for every K are fitted at once by EM with a
-static maximum K and a traced active count (`init_kmeans(..., n_active=k)`, vmapped), then the
-G x B (grid point, rollout) pairs, flattened into one batch axis, run
-`task_frames -> product (Eqs. 6-8) -> gmr_trajectory (Eqs. 10-15) -> impedance_gains
-(Eqs. 18-22) -> sims.rollout`, sharded over the devices (`experiments.sharding`) and chunked on
-each device (`sweep.chunk_size` elements vmapped at once) to bound memory.
+Per point (`sweep.csv`, one row each; means over the valid rollouts with percentile-bootstrap
+intervals, `experiments.stats`): J (`experiments.objective`), tracking precision, the
+robot's effort (RMS command u), the person's effort (RMS active force), the felt mass along
+each axis while carrying, the deviation under the push (mm per 10 N, signed along it),
+placement, the reference's own miss (no R changes it; beside J, not in it), saturation and
+peak force. A point is ranked (eligible as `best`, and for the Pareto front) only when it
+stays within the physical bounds `sweep.max_*` (unstable count, placement, saturation,
+peak force) with at least `sweep.min_finite_fraction` of its rollouts valid; otherwise its
+row's `fails` says which bound and by how much. `pareto` marks the ranked points that no
+other ranked point beats on precision, the robot's and the person's effort at once (the
+trade-off of Section V).
 
-Statistics (on the host): per grid point and metric, the mean over the valid rollouts
-(stable, started where asked) and its percentile-bootstrap confidence interval at
-`sweep.confidence` (`experiments.stats`: never negative for a non-negative metric).
-Rollouts that went unstable are counted (`n_not_finite`) and left out of every mean; Riccati
-solves that did not converge are counted per grid point (`n_riccati_failed`, rollouts with
-any failed step). A grid point is ranked (`ranked`, eligible as `best`) only when at least
-`sweep.min_finite_fraction` of its rollouts are valid. `sweep.csv` holds one row per grid
-point; BIC per K goes to metrics.json.
+Programs: the TP-GMMs for every K by EM at once (static K_max, traced active count,
+vmapped), the references for every K and frame set, and the rollouts: one program for the
+G x B (point, rollout) pairs and the pushed pairs, sharded over the devices
+(`experiments.sharding`) and chunked per device (`sweep.chunk_size`).
 """
 
 import collections
@@ -38,13 +41,23 @@ import numpy as np
 
 import tpgmm_jax as tg
 from experiments import data as data_lib
-from experiments import objective, pipeline, sharding, stats
+from experiments import evaluation, objective, pipeline, sharding, stats
 from experiments.config import Config
-from experiments.pipeline import METRICS, Evaluator
+from experiments.pipeline import Evaluator
 
 # Python-side trace counters: incremented while jax traces (never while compiled code runs),
 # so tests can check that a sweep traces, hence compiles, its program exactly once.
 TRACES = collections.Counter()
+
+AXES = ("x1", "x2", "x3")
+# Per-rollout figures in the csv's column order (objective first). The efforts are RMS
+# values (N, m/s^2) beside their integrals; felt_mass_x* are kg per kg of the unit mass.
+METRICS = ("objective", "tracking_error", "robot_rms_command", "human_rms_force",
+           "felt_mass_x1", "felt_mass_x2", "felt_mass_x3", "placement_error",
+           "release_tracking", "reference_miss", "robot_effort", "human_effort", "peak_force",
+           "saturation", "ik_error")
+# The Pareto front's figures (lower is better on each).
+PARETO = ("tracking_error", "robot_rms_command", "human_rms_force")
 
 
 class Grid(NamedTuple):
@@ -71,7 +84,7 @@ def make_grid(config: Config) -> Grid:
   sw = config.sweep
   k_values = list(dict.fromkeys(sw.n_components))
   points = list(itertools.product(range(len(k_values)), sw.r_scales, sw.ratios, sw.shapes))
-  cost = np.stack([pipeline.cost_matrix(r, q, s) for _, r, q, s in points])
+  cost = np.stack([tg.r_blockdiag(r, q, s) for _, r, q, s in points])
   return Grid(n_components=np.array([k_values[p[0]] for p in points]),
               k_index=np.array([p[0] for p in points]), k_values=np.array(k_values),
               r=np.array([p[1] for p in points], np.float64),
@@ -79,14 +92,13 @@ def make_grid(config: Config) -> Grid:
               shape=np.array([p[3] for p in points], np.float64), cost=cost)
 
 
-def fit_all(key, X, k_values, *, k_max: int, reg, tol, max_iter: int,
+def fit_all(key, X, k_values, reg, tol, *, k_max: int, max_iter: int,
             init: str = "time_slices"):
   """TP-GMMs for every K in one program: static K_max, traced active count (vmapped).
 
   Args:
     key: PRNG key of the k-means init (the same for every K). X: (N, T, P, D).
-    init: `model.init`, see `pipeline.init_model`.
-    k_values: (nK,) int active counts, each in [1, k_max].
+    k_values: (nK,) int active counts, each in [1, k_max]. init: `model.init`.
 
   Returns:
     models: TPGMM with a leading nK axis (K_max components each, the inactive ones weight 0);
@@ -99,35 +111,82 @@ def fit_all(key, X, k_values, *, k_max: int, reg, tol, max_iter: int,
   return jax.vmap(one)(k_values)
 
 
-def make_program(ev: Evaluator, *, n_devices: int, chunk_size: int | None, k_max: int,
-                 max_iter: int, fast_compile: bool = False, init: str = "time_slices"):
-  """The sweep as one jitted function.
+class Push(NamedTuple):
+  """The pushed lanes of a sweep (Fig. 7's pulse, `[perturbation]`): `axes` (A,) 1-based,
+  `n` frame sets pushed per axis and point, the pulse over [start, end] s of `magnitude` N,
+  and the control steps [first, last) over which the deviation is read."""
 
-  `program(key, X, reg, tol, k_values, k_index, cost, origins, rotations, humans, keys)`:
-  X (N, T, P, D); k_values (nK,); k_index (G,); cost (G, 6, 6); origins (B, 2, 3),
-  rotations (B, 2, 3, 3); humans and keys with a leading B. Returns (metrics dict of
-  (G, B) arrays, FitInfo (nK leading), bic (nK,)).
+  axes: tuple
+  n: int
+  start: float
+  end: float
+  magnitude: float
+  first: int
+  last: int
+
+
+def push_of(config: Config, times: np.ndarray, n_rollouts: int) -> Push:
+  """The config's push: at `perturbation.time` of the duration, the deviation read from
+  the pulse's start to 1 s after its end (the robot's response has settled by then)."""
+  pt = config.perturbation
+  centre, half = pt.time * float(times[-1]), 0.5 * pt.width
+  n = min(pt.n_frames, n_rollouts) if pt.enabled else 0
+  first = int(np.searchsorted(times, centre - half))
+  last = max(int(np.searchsorted(times, centre + half + 1.0)), first + 1)
+  return Push(tuple(pt.axes) if n else (), n, centre - half, centre + half, pt.magnitude,
+              first, last)
+
+
+def make_program(ev: Evaluator, push: Push, *, n_devices: int, chunk_size: int | None,
+                 fast_compile: bool = False):
+  """The rollouts of a sweep as one jitted function over one batch of lanes.
+
+  `program(models, k_index, cost, origins, rotations, humans, keys)`: models (nK leading);
+  k_index (G,); cost (G, 6, 6); origins (B, 2, 3), rotations (B, 2, 3, 3); humans
+  (nK, B leading: each K's partners follow its own reference); keys (B, 2). The lanes are
+  the G x B (point, rollout) pairs, then per point and pushed axis the first `push.n`
+  rollouts again with the pulse (same frames, partner and key). Returns (figures dict of
+  (G, B) arrays (felt_mass (G, B, 3)), deviations (G, A, n) m: the largest of pushed minus
+  unpushed position along the push over the read window; NaN where either went unstable).
   """
   mesh = sharding.batch_mesh(n_devices)
 
-  def element(g, i, models, k_index, cost, origins, rotations, humans, keys):
+  def element(g, i, axis, models, k_index, cost, origins, rotations, humans, keys):
     TRACES["element"] += 1
-    model = jax.tree.map(lambda a: a[k_index[g]], models)
-    human = jax.tree.map(lambda a: a[i], humans)
-    return ev.metrics(model, origins[i], rotations[i], cost[g], human, keys[i])
+    pick = lambda tree: jax.tree.map(lambda a: a[k_index[g]], tree)  # noqa: E731
+    human = jax.tree.map(lambda a: a[i], pick(humans))
+    human = evaluation.pushed(human, jnp.maximum(axis, 1), push.start, push.end,
+                              jnp.where(axis > 0, push.magnitude, 0.0))
+    return evaluation.rollout_figures(ev, pick(models), origins[i], rotations[i], cost[g],
+                                      human, keys[i], window=(push.first, push.last))
 
-  batched = sharding.shard_vmap(element, mesh, (0, 0) + (None,) * 7, chunk_size=chunk_size)
+  batched = sharding.shard_vmap(element, mesh, (0, 0, 0) + (None,) * 7,
+                                chunk_size=chunk_size)
 
   @functools.partial(jax.jit, compiler_options=pipeline.compiler_options(fast_compile))
-  def program(key, X, reg, tol, k_values, k_index, cost, origins, rotations, humans, keys):
+  def program(models, k_index, cost, origins, rotations, humans, keys):
     TRACES["program"] += 1
-    models, info, bic = fit_all(key, X, k_values, k_max=k_max, reg=reg, tol=tol, init=init,
-                                max_iter=max_iter)
-    n_grid, n_roll = cost.shape[0], origins.shape[0]
-    g = jnp.repeat(jnp.arange(n_grid), n_roll)
-    i = jnp.tile(jnp.arange(n_roll), n_grid)
-    out = batched(g, i, models, k_index, cost, origins, rotations, humans, keys)
-    return jax.tree.map(lambda a: a.reshape(n_grid, n_roll), out), info, bic
+    n_grid, n_roll, n_axes = cost.shape[0], origins.shape[0], len(push.axes)
+    lanes = [(i, 0) for i in range(n_roll)]
+    lanes += [(j, a) for a in push.axes for j in range(push.n)]
+    lanes = np.array(lanes, int)
+    n_lanes = len(lanes)
+    g = jnp.repeat(jnp.arange(n_grid), n_lanes)
+    i = jnp.tile(jnp.asarray(lanes[:, 0]), n_grid)
+    axis = jnp.tile(jnp.asarray(lanes[:, 1]), n_grid)
+    out = batched(g, i, axis, models, k_index, cost, origins, rotations, humans, keys)
+    out = jax.tree.map(lambda a: a.reshape((n_grid, n_lanes) + a.shape[1:]), out)
+    window = out.pop("window")  # (G, lanes, W, 3)
+    main = jax.tree.map(lambda a: a[:, :n_roll], out)
+    if not n_axes:
+      return main, jnp.zeros((n_grid, 0, 0), cost.dtype)
+    free = window[:, None, :push.n]  # (G, 1, n, W, 3)
+    pushed = window[:, n_roll:].reshape(n_grid, n_axes, push.n, *window.shape[2:])
+    axes = jnp.asarray(push.axes) - 1
+    along = jnp.take_along_axis(pushed - free, axes[None, :, None, None, None], axis=-1)
+    ok = main["finite"][:, None, :push.n] & out["finite"][:, n_roll:].reshape(
+        n_grid, n_axes, push.n)
+    return main, jnp.where(ok, jnp.max(along[..., 0], axis=-1), jnp.nan)
 
   return program
 
@@ -135,26 +194,38 @@ def make_program(ev: Evaluator, *, n_devices: int, chunk_size: int | None, k_max
 _PROGRAMS: dict = {}
 
 
-def program_for(config: Config, ev: Evaluator, n_devices: int):
-  """`make_program` of a config and its Evaluator, memoized per (config, control times,
-  devices), which determine the Evaluator: repeated runs of one config in a process reuse
-  the compiled program (tests share it)."""
+def programs_for(config: Config, ev: Evaluator, push: Push, n_devices: int):
+  """(fit, references, rollouts) jitted programs of a config and its Evaluator, memoized
+  per (config, control times, devices): repeated runs of one config in a process reuse
+  them (tests share them); one entry per distinct config, released with `clear_programs`."""
   key = (config, ev.times, n_devices)
   if key not in _PROGRAMS:
     sw, md = config.sweep, config.model
-    _PROGRAMS[key] = make_program(
-        ev, n_devices=n_devices, k_max=int(max(sw.n_components)), max_iter=md.max_iter,
-        fast_compile=config.experiment.fast_compile, init=md.init,
+    options = pipeline.compiler_options(config.experiment.fast_compile)
+    fit = jax.jit(functools.partial(fit_all, k_max=int(max(sw.n_components)),
+                                    max_iter=md.max_iter, init=md.init),
+                  compiler_options=options)
+    refs = jax.jit(jax.vmap(jax.vmap(functools.partial(evaluation.reference_states, ev),
+                                     in_axes=(None, 0, 0)), in_axes=(0, None, None)),
+                   compiler_options=options)
+    _PROGRAMS[key] = fit, refs, make_program(
+        ev, push, n_devices=n_devices, fast_compile=config.experiment.fast_compile,
         chunk_size=sw.chunk_size or None)
   return _PROGRAMS[key]
+
+
+def clear_programs() -> None:
+  """Drops the memoized programs and their compiled executables."""
+  _PROGRAMS.clear()
+  _COMPILED.clear()
 
 
 _COMPILED: dict = {}
 
 
 def compile_once(program, args):
-  """`program.lower(*args).compile()`, memoized per program and argument shapes/dtypes (so
-  the compile time is measured apart from the run and paid once per process)."""
+  """`program.lower(*args).compile()`, memoized per program and argument shapes/dtypes (the
+  compile time is measured apart from the run, and paid once per process)."""
   sig = str(jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype), args))
   key = (program, sig)  # the program itself (not its id): kept alive, never confused
   if key not in _COMPILED:
@@ -168,10 +239,42 @@ def valid(metrics: dict) -> np.ndarray:
   return ok & np.asarray(metrics.get("ik_ok", np.ones_like(ok)), bool)
 
 
-def table(grid: Grid, metrics: dict, bic: np.ndarray, confidence: float,
-          min_fraction: float = 0.0) -> list[dict]:
-  """One row per grid point: the grid values, counts, whether it is ranked (at least
-  `min_fraction` of its rollouts valid), BIC of its K, mean and CI per metric."""
+def per_rollout_columns(out: dict, duration: float) -> dict:
+  """The METRICS columns (G, B) from the program's figures (RMS efforts, felt mass per axis)."""
+  cols = {k: np.asarray(v) for k, v in out.items() if k != "felt_mass"}
+  cols["robot_rms_command"] = np.sqrt(np.asarray(out["robot_effort"], np.float64) / duration)
+  cols["human_rms_force"] = np.sqrt(np.asarray(out["human_effort"], np.float64) / duration)
+  felt = np.asarray(out["felt_mass"], np.float64)
+  cols.update({f"felt_mass_{a}": felt[..., j] for j, a in enumerate(AXES)})
+  return cols
+
+
+def failures(row: dict, sw) -> list[str]:
+  """Why a row is outside the sweep's physical bounds (`sweep.max_*`), one line per bound."""
+  out = []
+  if row["n_not_finite"] > sw.max_unstable:
+    out.append(f"{row['n_not_finite']} unstable > sweep.max_unstable = {sw.max_unstable}")
+  if row["n_valid"] < sw.min_finite_fraction * row["n_rollouts"] or row["n_valid"] == 0:
+    out.append(f"{row['n_valid']} of {row['n_rollouts']} valid < sweep.min_finite_fraction "
+               f"= {sw.min_finite_fraction:g}")
+  for key, col, unit in (("max_placement", "placement_error", " m"),
+                         ("max_saturation", "saturation", ""),
+                         ("max_peak_force", "peak_force", " N")):
+    v, bound = row[f"{col}_mean"], getattr(sw, key)
+    if np.isfinite(v) and v > bound:
+      out.append(f"{col} {v:.4g}{unit} > sweep.{key} = {bound:g}{unit} ({v / bound:.3g}x)")
+  return out
+
+
+def table(grid: Grid, metrics: dict, bic: np.ndarray, confidence: float, sw,
+          deviations: np.ndarray | None = None, push: Push | None = None) -> list[dict]:
+  """One row per grid point: the grid values, counts, BIC of its K, mean and CI per metric,
+  the push deviation per axis (mm per 10 N), `fails` (`failures`), `ranked`, `pareto`.
+
+  Args:
+    metrics: METRICS and finite, ik_ok, riccati_ok, each (G, B). sw: the SweepConfig.
+    deviations: (G, A, n) m, the pushed lanes (`make_program`); push: their Push.
+  """
   rows = []
   ok_all = valid(metrics)
   for gi in range(len(grid.r)):
@@ -182,13 +285,24 @@ def table(grid: Grid, metrics: dict, bic: np.ndarray, confidence: float,
     row.update(n_rollouts=int(ok.size), n_valid=int(ok.sum()),
                n_not_finite=int(np.sum(~np.asarray(metrics["finite"][gi], bool))),
                n_riccati_failed=int(np.sum(~np.asarray(metrics["riccati_ok"][gi], bool))),
-               ranked=bool(ok.sum() >= min_fraction * ok.size and ok.sum() > 0),
                bic=float(bic[grid.k_index[gi]]))
     for name in METRICS:  # J over every rollout (a failed one scores the penalty)
       use = np.ones_like(ok) if name == "objective" else ok
       mean, lo, hi, _ = stats.bootstrap_interval(metrics[name][gi], use, confidence)
       row.update({f"{name}_mean": mean, f"{name}_ci_lo": lo, f"{name}_ci_hi": hi})
+    for a, axis in enumerate(push.axes if push else ()):
+      per10 = 1e3 * 10.0 / push.magnitude * np.asarray(deviations[gi, a], np.float64)
+      fin = np.isfinite(per10)
+      mean, lo, hi, _ = stats.bootstrap_interval(np.where(fin, per10, 0.0), fin, confidence)
+      row.update({f"push_x{axis}_mm_per_10N_mean": mean, f"push_x{axis}_mm_per_10N_ci_lo": lo,
+                  f"push_x{axis}_mm_per_10N_ci_hi": hi})
+    fails = failures(row, sw)
+    row.update(ranked=not fails, fails="; ".join(fails))
     rows.append(row)
+  front = evaluation.pareto_front(
+      np.array([[r[f"{k}_mean"] for k in PARETO] for r in rows]), [r["ranked"] for r in rows])
+  for r, p in zip(rows, front):
+    r["pareto"] = bool(p)
   return rows
 
 
@@ -207,7 +321,7 @@ def write_csv(rows: list[dict], path: Path) -> None:
 
 
 def prepare(ctx: pipeline.Context, demos: data_lib.Demos):
-  """Host-side inputs: grid, control times, B randomized frames, partners and noise keys."""
+  """Host-side inputs: grid, control times, B randomized frames and noise keys."""
   config, dtype = ctx.config, ctx.dtype
   ro, sw = config.rollout, config.sweep
   grid = make_grid(config)
@@ -215,60 +329,76 @@ def prepare(ctx: pipeline.Context, demos: data_lib.Demos):
   times = pipeline.control_times(demos, ro.control_dt)
   origins, rotations = pipeline.new_frames(ctx.keys["frames"], *demos.frame_poses(),
                                            sw.n_rollouts, ro.frame_jitter, ro.angle_jitter,
-                                           sm=ctx.env.sm)
+                                           env=ctx.env)
   origins, rotations = origins[1:], rotations[1:]  # randomized frames only
   pipeline.check_reach(ctx.env, origins, rotations)
-  humans, keys = pipeline.sample_partners(config, ctx.keys["rollouts"], sw.n_rollouts,
-                                          float(times[-1]), dtype)
-  return grid, times, jnp.asarray(origins, dtype), jnp.asarray(rotations, dtype), humans, keys
+  keys = jax.random.split(jax.random.fold_in(ctx.keys["rollouts"], 1), sw.n_rollouts)
+  return grid, times, origins, rotations, keys
 
 
-def arguments(ctx: pipeline.Context, demos: data_lib.Demos, grid: Grid, origins, rotations,
-              humans, keys) -> tuple:
-  """The program's arguments (see `make_program`)."""
-  md, dtype = ctx.config.model, ctx.dtype
-  X = pipeline.frames_data(ctx.config, demos)
-  return (ctx.keys["init"], X, jnp.asarray(md.reg, dtype), jnp.asarray(md.tol, dtype),
-          jnp.asarray(grid.k_values), jnp.asarray(grid.k_index), jnp.asarray(grid.cost, dtype),
-          origins, rotations, humans, keys)
+def partners(ctx: pipeline.Context, refs, origins, duration: float):
+  """(nK, B leading) partners: those of each K follow its references (nK, B, T, n)."""
+  per_k = [evaluation.following_partners(ctx.config, ctx.keys["rollouts"], r, origins,
+                                         duration, ctx.env.sm.reach, ctx.dtype)
+           for r in np.asarray(refs)]
+  return jax.tree.map(lambda *xs: jnp.stack(xs), *per_k)
 
 
 def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   """Runs the sweep; writes `sweep.csv` in `out_dir`; returns the metrics (module docstring)."""
-  config = ctx.config
-  sw = config.sweep
+  config, dtype = ctx.config, ctx.dtype
+  sw, md = config.sweep, config.model
   n_devices = pipeline.check_devices(sw.n_devices, "sweep.n_devices")
   with progress.stage("demonstrations"):
     demos = pipeline.demonstrations(ctx)
-  grid, times, origins, rotations, humans, keys = prepare(ctx, demos)
+  grid, times, origins, rotations, keys = prepare(ctx, demos)
   ev = Evaluator.from_config(config, times, ctx.env)
-  program = program_for(config, ev, n_devices)
-  args = arguments(ctx, demos, grid, origins, rotations, humans, keys)
+  duration = float(times[-1])
+  push = push_of(config, times, sw.n_rollouts)
+  fit, refs_of, program = programs_for(config, ev, push, n_devices)
+  f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+  t_setup = time.perf_counter()
+  with progress.stage(f"learning (EM for K = {', '.join(map(str, grid.k_values))})"):
+    models, info, bic = jax.block_until_ready(fit(
+        ctx.keys["init"], pipeline.frames_data(config, demos), jnp.asarray(grid.k_values),
+        f(md.reg), f(md.tol)))
+  with progress.stage(f"references and partners ({len(grid.k_values)} x {sw.n_rollouts})"):
+    refs = jax.block_until_ready(refs_of(models, f(origins), f(rotations)))
+    humans = partners(ctx, refs, origins, duration)
+  setup_s = time.perf_counter() - t_setup
+  args = (models, jnp.asarray(grid.k_index), f(grid.cost), f(origins), f(rotations), humans,
+          keys)
   n_total = len(grid.r) * sw.n_rollouts
-  with progress.stage(f"compile ({n_total} rollouts)"):
+  n_pushed = len(grid.r) * len(push.axes) * push.n
+  with progress.stage(f"compile ({n_total} rollouts, {n_pushed} pushed)"):
     t0 = time.perf_counter()
     compiled = compile_once(program, args)
     compile_s = time.perf_counter() - t0
   with progress.stage(f"sweep on {n_devices} device(s)"):
     t0 = time.perf_counter()
-    out, info, bic = jax.block_until_ready(compiled(*args))
+    out, dev = jax.block_until_ready(compiled(*args))
     run_s = time.perf_counter() - t0
-  out = {k: np.asarray(v) for k, v in out.items()}
+  cols = per_rollout_columns(out, ev.scoring.duration)
   bic = np.asarray(bic, np.float64)
-  rows = table(grid, out, bic, sw.confidence, sw.min_finite_fraction)
+  rows = table(grid, cols, bic, sw.confidence, sw, np.asarray(dev), push)
   write_csv(rows, Path(out_dir) / "sweep.csv")
   ranked = [r for r in rows if r["ranked"]]
   top = best(rows)
   metrics = {
       "n_grid_points": len(rows), "n_rollouts_per_point": sw.n_rollouts,
-      "n_rollouts_total": n_total, "n_devices": n_devices,
-      "rollouts_not_finite": int(np.sum(~out["finite"])),
-      "riccati_failed_rollouts": int(np.sum(~out["riccati_ok"])),
-      "compile_s": compile_s, "sweep_s": run_s, "rollouts_per_s": n_total / run_s,
+      "n_rollouts_total": n_total, "n_pushed_rollouts": n_pushed, "n_devices": n_devices,
+      "rollouts_not_finite": int(np.sum(~cols["finite"])),
+      "riccati_failed_rollouts": int(np.sum(~cols["riccati_ok"])),
+      "setup_s": setup_s, "compile_s": compile_s, "sweep_s": run_s,
+      "rollouts_per_s": (n_total + n_pushed) / run_s,
       "objective": {"definition": objective.describe(ev.scoring), **ev.scoring._asdict()},
       "confidence": sw.confidence, "ci_method": stats.METHOD,
-      "min_finite_fraction": sw.min_finite_fraction,
+      "bounds": {k: getattr(sw, k) for k in ("max_unstable", "min_finite_fraction",
+                                             "max_placement", "max_saturation",
+                                             "max_peak_force")},
+      "push": push._asdict(),
       "n_ranked": len(ranked), "n_not_ranked": len(rows) - len(ranked),
+      "pareto_front": [r["grid_index"] for r in rows if r["pareto"]],
       "bic": {str(int(k)): float(v) for k, v in zip(grid.k_values, bic)},
       "em": {str(int(k)): {"n_iter": int(info.n_iter[j]), "converged": bool(info.converged[j])}
              for j, k in enumerate(grid.k_values)},
@@ -280,22 +410,31 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   }
   if recorder.active:
     with progress.stage("logging"):
-      _log(config, recorder, demos, times, grid, out, rows, top)
+      _log(recorder, demos, times, cols, rows, top)
   return metrics
 
 
-def _log(config, recorder, demos, times, grid, out, rows, top) -> None:
-  """Demonstrations, per-metric histograms of the best grid point and the table as text."""
+SUMMARY = ("grid_index", "n_components", "r", "ratio", "ranked", "pareto", "objective_mean",
+           "tracking_error_mean", "robot_rms_command_mean", "human_rms_force_mean",
+           "felt_mass_x1_mean", "felt_mass_x3_mean")
+
+
+def markdown(rows: list[dict], cols=SUMMARY) -> str:
+  """The rows as a markdown table (`cols` present in the rows)."""
+  cols = [c for c in cols if c in rows[0]]
+  fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
+  lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+  return "\n".join(lines + ["| " + " | ".join(fmt(r[k]) for k in cols) + " |" for r in rows])
+
+
+def _log(recorder, demos, times, cols, rows, top) -> None:
+  """Demonstrations, the best point's metric histograms, the trade-off and the table."""
   origins, rotations = demos.frame_poses()
   recorder.demos(demos.data, origins, rotations)
   if top is not None:
     gi = top["grid_index"]
-    ok = valid(out)[gi]
+    ok = valid(cols)[gi]
     recorder.rollouts(f"sweep/best_g{gi}", np.asarray(times), np.zeros((0, len(times), 3)),
-                      {k: out[k][gi][ok] for k in METRICS}, {}, 0)
-  cols = ["grid_index", "n_components", "r", "ratio", "shape_x1", "shape_x2", "shape_x3",
-          "n_valid", "ranked", "objective_mean", "objective_ci_lo", "objective_ci_hi"]
-  lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-  lines += ["| " + " | ".join(f"{r[k]:.4g}" if isinstance(r[k], float) else str(r[k])
-                              for k in cols) + " |" for r in rows]
-  recorder.text("sweep/table", "\n".join(lines))
+                      {k: cols[k][gi][ok] for k in METRICS}, {}, 0)
+  recorder.tradeoff(rows)
+  recorder.text("sweep/table", markdown(rows))

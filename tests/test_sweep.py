@@ -64,7 +64,11 @@ def demos_path() -> str:
 TINY = ("experiment.dtype=float64", "experiment.fast_compile=true", "rollout.robot=arm3", "rollout.physics_dt=0.01", "rollout.control_dt=0.05",
         "rollout.frame_jitter=0.01", "rollout.angle_jitter=0.05", "model.max_iter=20",
         "sweep.r_scales=[0.05, 0.5]", "sweep.ratios=[1.0]", "sweep.shapes=[[1.0, 1.0, 1.0]]",
-        "sweep.n_components=[2, 3]", "sweep.n_rollouts=5", "record.enabled=false")
+        "sweep.n_components=[2, 3]", "sweep.n_rollouts=5", "record.enabled=false",
+        # the 3-joint test arm on a 1 s carry is not the paper's task: bounds it can meet, so
+        # that the ranking is tested on the minimum fraction of valid rollouts
+        "sweep.max_unstable=5", "sweep.max_placement=1.0", "sweep.max_saturation=1.0",
+        "sweep.max_peak_force=1000.0", "perturbation.n_frames=2", "perturbation.axes=[3]")
 
 
 def tiny_config(*extra: str):
@@ -99,7 +103,9 @@ def test_csv_has_one_row_per_grid_point_with_finite_intervals():
     n_ok = int(r["n_valid"])
     assert 2 <= n_ok <= 5 - int(r["n_not_finite"]), r
     assert r["ranked"] == str(n_ok >= 0.9 * 5)
-    for m in ("objective", "placement_error", "robot_effort", "human_effort"):
+    assert (r["fails"] == "") == (r["ranked"] == "True")
+    for m in ("objective", "placement_error", "robot_effort", "human_effort", "felt_mass_x1",
+              "human_rms_force", "push_x3_mm_per_10N"):
       mean, lo, hi = (float(r[f"{m}_{s}"]) for s in ("mean", "ci_lo", "ci_hi"))
       assert all(math.isfinite(v) for v in (mean, lo, hi)), (m, r)
       assert 0 <= lo <= mean <= hi  # non-negative metrics: never a negative bound
@@ -113,7 +119,7 @@ def test_csv_has_one_row_per_grid_point_with_finite_intervals():
     wh = 1 / (o["duration"] * o["force_scale"] ** 2)
     wr = 1 / (o["duration"] * o["accel_scale"] ** 2)
     rest = j_ok - wh * float(r["human_effort_mean"]) - wr * float(r["robot_effort_mean"])
-    jensen = ((float(r["placement_error_mean"]) / o["placement_scale"]) ** 2
+    jensen = ((float(r["release_tracking_mean"]) / o["placement_scale"]) ** 2
               + (float(r["tracking_error_mean"]) / o["tracking_scale"]) ** 2)
     assert rest >= jensen * (1 - 1e-4) - 1e-6 * abs(j_ok)
   # BIC per K, shared by the rows of that K.
@@ -121,6 +127,14 @@ def test_csv_has_one_row_per_grid_point_with_finite_intervals():
   assert float(rows[0]["bic"]) == pytest.approx(metrics["bic"]["2"])
   assert float(rows[2]["bic"]) == pytest.approx(metrics["bic"]["3"])
   assert metrics["n_rollouts_total"] == 20 and metrics["rollouts_per_s"] > 0
+  assert metrics["n_pushed_rollouts"] == 4 * 2  # points x frames pushed
+  # Physical figures: RMS values are the integrals' roots; felt masses >= the unit mass
+  # (0 <= K^F <= force_gain_bound); the reference's miss does not depend on R (same K).
+  for r in rows:
+    assert float(r["felt_mass_x1_mean"]) >= 1.0
+  assert rows[0]["reference_miss_mean"] == rows[1]["reference_miss_mean"]
+  front = [int(r["grid_index"]) for r in rows if r["pareto"] == "True"]
+  assert front == metrics["pareto_front"] and front
 
 
 def test_whole_sweep_is_traced_once():
@@ -162,36 +176,60 @@ def test_bootstrap_interval_of_a_skewed_non_negative_metric_is_not_negative():
   assert 0.0 <= lo <= mean <= hi <= 1.0
 
 
-def test_table_counts_and_excludes_non_finite_rollouts():
+def _table(config, vals, finite, ik_ok=None, riccati_ok=None):
   from experiments import sweep
-  config = tiny_config("sweep.n_components=[3]", "sweep.r_scales=[0.1]")
-  grid = sweep.make_grid(config)
-  vals = np.array([[1.0, 2.0, 3.0, 1e30]])
   metrics = {name: vals.copy() for name in sweep.METRICS}
-  metrics["finite"] = np.array([[True, True, True, False]])
-  metrics["ik_ok"] = np.array([[True, True, True, True]])
-  metrics["riccati_ok"] = np.array([[True, False, True, True]])
-  (row,) = sweep.table(grid, metrics, np.array([7.0]), 0.95, min_fraction=0.75)
+  metrics["finite"] = finite
+  metrics["ik_ok"] = np.ones_like(finite) if ik_ok is None else ik_ok
+  metrics["riccati_ok"] = np.ones_like(finite) if riccati_ok is None else riccati_ok
+  return sweep.table(sweep.make_grid(config), metrics, np.array([7.0]), 0.95, config.sweep)
+
+
+def test_table_counts_and_excludes_non_finite_rollouts():
+  config = tiny_config("sweep.n_components=[3]", "sweep.r_scales=[0.1]",
+                       "sweep.min_finite_fraction=0.75")
+  vals = np.array([[0.1, 0.2, 0.3, 1e30]])
+  finite = np.array([[True, True, True, False]])
+  (row,) = _table(config, vals, finite, riccati_ok=np.array([[True, False, True, True]]))
   assert row["n_not_finite"] == 1 and row["n_riccati_failed"] == 1 and row["n_valid"] == 3
-  assert row["placement_error_mean"] == pytest.approx(2.0)  # the unstable rollout left out
-  assert row["bic"] == 7.0 and row["ranked"]
-  metrics["ik_ok"] = np.array([[False, True, True, True]])  # a missed start counts as invalid
-  (row,) = sweep.table(grid, metrics, np.array([7.0]), 0.95, min_fraction=0.75)
+  assert row["placement_error_mean"] == pytest.approx(0.2)  # the unstable rollout left out
+  assert row["bic"] == 7.0 and row["ranked"] and row["fails"] == ""
+  # a missed start counts as invalid
+  (row,) = _table(config, vals, finite, ik_ok=np.array([[False, True, True, True]]))
   assert row["n_valid"] == 2 and not row["ranked"]
-  assert row["placement_error_mean"] == pytest.approx(2.5)
+  assert row["placement_error_mean"] == pytest.approx(0.25)
+  assert row["fails"] == "2 of 4 valid < sweep.min_finite_fraction = 0.75"
+
+
+def test_a_point_outside_the_physical_bounds_is_reported_as_failing_and_why():
+  config = tiny_config("sweep.n_components=[3]", "sweep.r_scales=[0.1]",
+                       "sweep.max_unstable=0", "sweep.max_placement=0.012",
+                       "sweep.max_saturation=0.002", "sweep.max_peak_force=20",
+                       "sweep.min_finite_fraction=0.5")
+  vals = np.full((1, 4), 0.01)  # 1 cm placement, 1 % saturated, 0.01 N peak
+  (row,) = _table(config, vals, np.array([[True, True, True, False]]))
+  assert not row["ranked"] and not row["pareto"]
+  assert row["fails"] == ("1 unstable > sweep.max_unstable = 0; saturation 0.01 > "
+                          "sweep.max_saturation = 0.002 (5x)")
+
+
+def test_pareto_front_keeps_the_points_no_other_point_beats_everywhere():
+  from experiments import evaluation
+  v = np.array([[1.0, 3.0], [2.0, 2.0], [3.0, 1.0], [2.5, 2.5], [0.5, 0.5], [1.5, 1.5]])
+  ok = np.array([True, True, True, True, False, True])  # the best point is not ranked
+  got = evaluation.pareto_front(v, ok)
+  assert got.tolist() == [True, False, True, False, False, True]
+  assert evaluation.pareto_front(np.array([[1.0, 1.0], [1.0, 1.0]]), [True, True]).all()
 
 
 def test_a_point_resting_on_few_rollouts_is_not_ranked_best():
   """The best grid point is the lowest objective among the ranked ones: a lower mean over
   1 of 8 rollouts does not win (today's failure: "best" on 1 of 8, with a null interval)."""
   from experiments import sweep
-  config = tiny_config("sweep.n_components=[3]", "sweep.r_scales=[0.1, 1.0]")
-  grid = sweep.make_grid(config)
-  vals = np.array([[0.1] * 8, [1.0] * 8])
-  metrics = {name: vals.copy() for name in sweep.METRICS}
-  metrics["finite"] = np.array([[True] + [False] * 7, [True] * 8])
-  metrics["riccati_ok"] = np.ones((2, 8), bool)
-  rows = sweep.table(grid, metrics, np.array([1.0]), 0.95, min_fraction=0.9)
+  config = tiny_config("sweep.n_components=[3]", "sweep.r_scales=[0.1, 1.0]",
+                       "sweep.min_finite_fraction=0.9")
+  vals = np.array([[0.01] * 8, [0.1] * 8])
+  rows = _table(config, vals, np.array([[True] + [False] * 7, [True] * 8]))
   assert [r["ranked"] for r in rows] == [False, True]
   assert rows[0]["objective_mean"] < rows[1]["objective_mean"]
   assert np.isnan(rows[0]["placement_error_ci_lo"])  # 1 valid rollout: no interval
@@ -224,8 +262,8 @@ def test_sweep_through_the_api_writes_its_folder(tmp_path):
   import experiments
   config, metrics, _, _ = tiny_sweep()
   m = experiments.run(config, out=tmp_path / "sweep")
-  assert sorted(p.name for p in (tmp_path / "sweep").iterdir()) == [
-      "config.toml", "metrics.json", "sweep.csv"]
+  assert {"config.toml", "metrics.json", "sweep.csv"} <= {
+      p.name for p in (tmp_path / "sweep").iterdir()}
   assert m["n_ranked"] + m["n_not_ranked"] == 4
   assert m["best_grid_index"] == metrics["best_grid_index"]
   assert m["ci_method"].startswith("percentile bootstrap")

@@ -22,7 +22,10 @@ WAM_TINY = ("experiment.dtype=float64", "experiment.fast_compile=true", "demos.n
             "demos.n_steps=60", "demos.duration=6.0", "model.n_components=4",
             "model.max_iter=30", "rollout.control_dt=0.02", "tune.n_train_frames=2",
             "tune.n_heldout_frames=1", "tune.n_devices=1", "tune.checkpoint=false",
-            "record.enabled=false")
+            "record.enabled=false", "tune.parameterization=log_diag",
+            # 2 demonstrations of a 6 s carry do not resolve the paper's 2 mm / 10 cm/s
+            # floors (5.7 % of the steps saturated): the 1 cm / 3 cm/s / 0.5 N ones
+            "control.cov_floor=[1e-4, 1e-3, 0.25]")
 
 _CACHE: dict = {}
 
@@ -101,7 +104,7 @@ def _toy_tuner(fail_beyond: float, learning_rate: float):
     return optax.apply_updates(theta, jax.tree.map(lambda u: scale * u, updates)), state
 
   return tune.Tuner(value_and_grad=value_and_grad, propose=propose, evaluate=None,
-                    initial_poses=None, optimizer=opt)
+                    cost=None, optimizer=opt)
 
 
 class _NoGuard:
@@ -131,8 +134,8 @@ def test_objective_scores_failures_with_the_penalty_and_states_units():
   obj = objective.Objective(placement_scale=0.01, tracking_scale=0.02, force_scale=5.0,
                             accel_scale=5.0, duration=10.0, failure_penalty=100.0)
   z = jnp.zeros(3)
-  m = sims.Metrics(placement_error=jnp.array([0.01, 0.02, jnp.nan]),
-                   reference_miss=z, release_tracking=z,
+  m = sims.Metrics(placement_error=z, reference_miss=z,
+                   release_tracking=jnp.array([0.01, 0.02, jnp.nan]),
                    tracking_error=jnp.array([0.02, 0.0, 0.0]),
                    robot_effort=jnp.array([250.0, 0.0, 0.0]),
                    human_effort=jnp.array([0.0, 500.0, 0.0]), peak_force=z, saturation=z,
@@ -142,11 +145,40 @@ def test_objective_scores_failures_with_the_penalty_and_states_units():
   # 1 (placement = scale) + 1 (tracking = scale) + 1 (RMS u = 5 m/s^2); 4 + 2 (RMS f = 7.07 N).
   np.testing.assert_allclose(j, [3.0, 6.0, 100.0], rtol=1e-6)
   # The failed rollout's gradient is 0, not NaN, even where its own metrics are NaN.
-  g = jax.grad(lambda p: jnp.sum(objective.per_rollout(m._replace(placement_error=p), obj)))(
-      m.placement_error)
+  g = jax.grad(lambda p: jnp.sum(objective.per_rollout(m._replace(release_tracking=p), obj)))(
+      m.release_tracking)
   assert np.all(np.isfinite(np.asarray(g))) and float(g[2]) == 0.0
   text = objective.describe(obj)
   assert "0.01 m" in text and "5 N" in text and "5 m/s^2" in text and "100" in text
+
+
+def test_constrained_objective_is_the_effort_plus_squared_hinges():
+  from experiments import objective
+  obj = objective.Objective(kind="constrained", force_scale=5.0, duration=10.0,
+                            tracking_budget=0.005, felt_mass_max=4.0, penalty=10.0)
+  z, ones = jnp.zeros(3), jnp.ones(3, bool)
+  m = {"human_effort": jnp.array([250.0, 250.0, 0.0]),   # RMS 5 N: 1
+       "tracking_error": jnp.array([0.004, 0.0075, 0.0]),  # 1.5x the budget: 10 * 0.25
+       "felt_mass": jnp.array([[2.0, 3.0, 4.0], [1.0, 1.0, 6.0], [1.0, 1.0, 1.0]]),
+       "finite": jnp.array([True, True, False]), "ik_ok": ones, "release_tracking": z}
+  np.testing.assert_allclose(objective.per_rollout(m, obj), [1.0, 1.0 + 2.5 + 2.5, 100.0],
+                             rtol=1e-6)
+  assert "felt mass / 4" in objective.describe(obj) and "0.005 m" in objective.describe(obj)
+  with pytest.raises(ValueError, match="felt"):
+    objective.per_rollout({k: v for k, v in m.items() if k != "felt_mass"}, obj)
+
+
+def test_felt_mass_is_averaged_over_the_carry():
+  import sims
+  from experiments import objective
+  times = jnp.linspace(0.0, 10.0, 101)
+  human = sims.make_human(10.0, dtype=jnp.float64)  # holds fully over [3.1, 7.2] s
+  kf = jnp.zeros((101, 3, 3)).at[:, 0, 0].set(0.5).at[:, 2, 2].set(
+      jnp.where((times > 5.0), 0.75, 0.0))
+  felt = np.asarray(objective.felt_mass_carrying(kf, times, human))
+  inside = (np.asarray(times) >= 3.1 - 1e-9) & (np.asarray(times) <= 7.2 + 1e-9)
+  want_x3 = np.mean(np.where(np.asarray(times)[inside] > 5.0, 4.0, 1.0))
+  np.testing.assert_allclose(felt, [2.0, 1.0, want_x3], rtol=1e-9)
 
 
 def test_paired_improvement_and_its_interval():
@@ -199,6 +231,12 @@ def test_parameterizations_round_trip():
   for p in ("log_diag", "cholesky"):
     theta = tune.params_from_diagonal(diag, p, jnp.float64)
     np.testing.assert_allclose(tune.cost_from_params(theta, p), np.diag(diag), rtol=1e-12)
+  # R_t on a time basis: the constant start is diag(diag) at every step.
+  import tpgmm_jax as tg
+  basis = tg.bernstein_basis(jnp.linspace(0.0, 2.0, 7), 3)
+  theta = tune.params_from_diagonal(diag, "time_basis", jnp.float64, 3)
+  np.testing.assert_allclose(tune.cost_from_params(theta, "time_basis", basis),
+                             np.broadcast_to(np.diag(diag), (7, 6, 6)), rtol=1e-12)
   # Every Cholesky parameter gives an SPD R, off-diagonal terms included.
   theta = jnp.asarray(np.random.default_rng(1).normal(size=(6, 6)))
   r = np.asarray(tune.cost_from_params(theta, "cholesky"))
