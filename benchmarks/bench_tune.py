@@ -67,7 +67,7 @@ def main():
   setup_s = time.perf_counter() - t0
   say(f"device {jax.devices()[0].device_kind}; setup (demos, EM, IK) {setup_s:.1f} s")
   _, theta = tune.initial_params(config)
-  cost = tune.cost_from_params(theta, config.tune.parameterization)
+  cost = st.tuner.cost(theta)
   model, train, ev = st.model, st.train, st.evaluator
   b = int(train.origins.shape[0])
   n_phys = len(st.times) * ev.env.n_sub
@@ -142,7 +142,8 @@ def parts(ev, model, train, ctx, config, st, theta, cost, fwd, reps):
   ev2 = dataclasses.replace(ev, env=flip)
   tuner2 = tune.make_tuner(ev2, parameterization=config.tune.parameterization,
                            optimizer=config.tune.optimizer,
-                           learning_rate=config.tune.learning_rate, n_devices=st.n_devices)
+                           learning_rate=config.tune.learning_rate, n_devices=st.n_devices,
+                           n_basis=config.tune.n_basis)
   try:
     c, t, _ = timed(tuner2.value_and_grad, theta, model, train, reps=reps)
     rows.append((f"grad, checkpoint {'on' if flip.checkpoint else 'off'}", t, c, t / fwd))

@@ -5,7 +5,8 @@
 #   bash benchmarks/gpu_run.sh em care gains gains_cb   # library stages (gains_cb: CUDA-graph while loops)
 #   bash benchmarks/gpu_run.sh care_path em_fast lqr care_path_cb  # issue 24: CARE solves/s on
 #     trajectories (per-step vs path), EM methods, DiffMPC's LQ problem
-#   bash benchmarks/gpu_run.sh tune tune_cb tune_run   # bench_tune.py (tune_cb: CUDA-graph while loops), a tune run
+#   bash benchmarks/gpu_run.sh sweep tune_run   # the shipped sweep and tune (bench_sweep.py)
+#   bash benchmarks/gpu_run.sh tune tune_cb   # bench_tune.py (tune_cb: CUDA-graph while loops)
 #   bash benchmarks/gpu_run.sh tests     # the test suite on the GPU (run it alone: ~10 min cap)
 # Each stage's log goes to $OUT/<stage>.log (or ./runs/gpu if OUT is unset); `tests` also
 # writes $OUT/tests.xml (junit) and $OUT/tests_summary.json (device, versions, counts).
@@ -51,11 +52,13 @@ for stage in "$@"; do
     lqr)     limit="${STAGE_TIMEOUT:-200}"
              cmd="python3 benchmarks/bench_lqr.py --dtypes float64 --modes independent,posed --unroll 1,full --repeats 10" ;;
     rollout) cmd="python3 benchmarks/bench_rollout.py --batch 1024 4096 16384 65536 --grad-batch 1024" ;;
-    sweep)   cmd="python3 benchmarks/bench_sweep.py" ;;
+    sweep)   limit="${STAGE_TIMEOUT:-500}"  # the shipped sweep, figures per point
+             cmd="python3 benchmarks/bench_sweep.py --stage sweep ${SWEEP_ARGS:-}" ;;
     scaling) cmd="python3 benchmarks/bench_scaling.py" ;;
     tune)    cmd="python3 benchmarks/bench_tune.py --steps 3 ${TUNE_ARGS:-}" ;;
     tune_cb) cmd="env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL python3 benchmarks/bench_tune.py --steps 3 ${TUNE_ARGS:-}" ;;
-    tune_run) cmd="python3 -m experiments run tune --out $out/tune_run ${TUNE_RUN_ARGS:-}" ;;
+    tune_run) limit="${STAGE_TIMEOUT:-560}"  # the shipped tune (TUNE_RUN_ARGS: --set k=v ...)
+             cmd="python3 benchmarks/bench_sweep.py --stage tune ${TUNE_RUN_ARGS:-}" ;;
     tests)   limit="${STAGE_TIMEOUT:-570}"
              cmd="python3 benchmarks/gpu_tests.py --out $out --timeout $((limit - 30)) ${TESTS_ARGS:-}" ;;
     *) echo "unknown stage $stage"; continue ;;
