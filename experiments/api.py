@@ -137,6 +137,14 @@ def check_inputs(config: Config, *, connect: str | None = None, figures: bool = 
       fix = "set it to false" if key == "record.enabled" else "run without it"
       raise ConfigError(f"{key}: the {kind} recording shows the arms in 3-D; {fix} for the "
                         "planar robot (rollout.robot = planar)")
+  if config.rollout.human == "optimal" and config.rollout.robot in ("wam", "arm3"):
+    raise ConfigError(
+        "rollout.human: 'optimal' (Eq. (19)'s partner) is not supported on the arms: on the "
+        "shipped quickstart 5 of its 13 rollouts diverged (joints at their torque limits) "
+        "with the end-effector within 1 cm of the reference while the wrist joints turned "
+        "at several rad/s, a motion Eq. (16)'s task-space model, and so its stability "
+        "margins (positive with this partner too), cannot see; use rollout.human = bell, "
+        "or the planar robot")
   if config.demos.source == "npz" and not config.model.path:
     from experiments import data
     demos = data.from_npz(config.demos.path)

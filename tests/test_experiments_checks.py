@@ -152,3 +152,13 @@ def test_estimate_of_the_shipped_configs_on_the_cpu(name, lo, hi):
   assert lo <= est.seconds <= hi, estimate.clock(est.seconds)
   assert est.bytes < 16e9
   assert "estimate: about" in estimate.describe(est, "here")
+
+
+def test_optimal_partner_on_the_arms_is_refused_with_the_reason(tmp_path, capsys):
+  """Eq. (19)'s partner diverged on the shipped quickstart with positive margins: refused
+  on the arms, before anything runs, saying why."""
+  code, _, err = run_cli(["run", "quickstart", "--out", str(tmp_path / "out"), "--set",
+                          "rollout.human=optimal"], capsys)
+  assert code == 2 and err.count("\n") == 1, err
+  assert "rollout.human: 'optimal'" in err and "diverged" in err and "bell" in err, err
+  assert not (tmp_path / "out").exists()
