@@ -264,9 +264,15 @@ def _care_path_fwd(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine, d
 def _care_path_bwd(max_newton, newton_tol, rtol, max_iter, refine, doublings, elementwise,
                    res, cot):
   s, a, b, q, r = res
+  return path_vjp(s, a, b, q, r, cot.S)
+
+
+def path_vjp(s, a, b, q, r, sbar):
+  """Cotangents (A, B, Q, R) of a path solve from S's cotangent `sbar` (T, n, n), by the
+  implicit function theorem at every step (module docstring)."""
   g = care._gain_matrix(b, sym(r))
   ac = a[None] - mm(g[None], s)
-  lam = jax.vmap(lambda ac_t, sbar_t: solve_lyapunov_smith(ac_t.T, sym(sbar_t))[0])(ac, cot.S)
+  lam = jax.vmap(lambda ac_t, sbar_t: solve_lyapunov_smith(ac_t.T, sym(sbar_t))[0])(ac, sbar)
 
   def residuals(a_, b_, q_, r_):
     return jax.vmap(lambda s_t, q_t: care.care_residual(s_t, a_, b_, q_t, r_))(s, q_)
