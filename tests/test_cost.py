@@ -82,3 +82,21 @@ def test_time_shaped_gradient_matches_finite_differences():
     fd[idx] = (float(scalar(jnp.asarray(theta0 + e)))
                - float(scalar(jnp.asarray(theta0 - e)))) / (2 * eps)
   np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7 * np.abs(fd).max())
+
+
+def test_max_eigenvalue_of_small_symmetric_matrices_against_numpy():
+  rng = np.random.default_rng(5)
+  for d in (1, 2, 3):
+    a = rng.normal(size=(200, d, d))
+    s = 0.5 * (a + np.swapaxes(a, -1, -2))
+    s[:20] = np.eye(d) * rng.normal(size=(20, 1, 1))  # isotropic: all eigenvalues repeated
+    s[20:40] = np.diag(np.r_[1.0, np.ones(d - 1) * 0.3])  # a repeated smallest pair
+    got = np.asarray(gains.max_eigenvalue_sym(jnp.asarray(s)))
+    np.testing.assert_allclose(got, np.linalg.eigvalsh(s)[:, -1], rtol=1e-6, atol=1e-6)
+    g = np.asarray(jax.grad(lambda x: jnp.sum(gains.max_eigenvalue_sym(x)))(jnp.asarray(s)))
+    assert np.all(np.isfinite(g))
+    # away from repeated eigenvalues the gradient along symmetric directions is v v^T of
+    # the top eigenvector (the function reads the input as symmetric)
+    w, v = np.linalg.eigh(s[50])
+    np.testing.assert_allclose(0.5 * (g[50] + g[50].T), np.outer(v[:, -1], v[:, -1]),
+                               atol=1e-5)

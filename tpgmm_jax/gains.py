@@ -71,9 +71,43 @@ def bound_force_gain(force_gain, bound):
   `K^F <- K^F * bound / max(lambda_max(sym K^F), bound)`: unchanged where it already is
   within the bound (and then with the gradient of K^F alone).
   """
-  lam = jnp.linalg.eigvalsh(sym(force_gain))[..., -1]
+  lam = max_eigenvalue_sym(sym(force_gain))
   scale = bound / jnp.maximum(lam, bound)
   return force_gain * scale[..., None, None]
+
+
+def _safe_sqrt(x, eps):
+  """sqrt(x) for x >= 0 with a zero (not NaN) gradient where x <= eps."""
+  pos = x > eps
+  return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def max_eigenvalue_sym(s):
+  """(...,) the largest eigenvalue of symmetric matrices (..., d, d), in closed form for
+  d <= 3 (the trigonometric solution of the characteristic cubic), `eigvalsh` above.
+
+  The closed form keeps every batch size on an accelerator (cuSolver's batched eigensolver
+  refuses millions of 3 x 3 matrices: a sweep's lanes x control steps) and has finite
+  gradients at repeated eigenvalues (guarded square roots and arccos).
+  """
+  d = s.shape[-1]
+  if d == 1:
+    return s[..., 0, 0]
+  tiny = jnp.finfo(s.dtype).eps * (1.0 + jnp.max(jnp.abs(s), axis=(-1, -2)))
+  if d == 2:
+    m = 0.5 * (s[..., 0, 0] + s[..., 1, 1])
+    q = 0.5 * (s[..., 0, 0] - s[..., 1, 1])
+    return m + _safe_sqrt(q * q + s[..., 0, 1] ** 2, tiny ** 2)
+  if d > 3:
+    return jnp.linalg.eigvalsh(s)[..., -1]
+  q = jnp.trace(s, axis1=-2, axis2=-1) / 3.0
+  eye = jnp.eye(3, dtype=s.dtype)
+  c = s - q[..., None, None] * eye
+  p = _safe_sqrt(jnp.sum(c * c, axis=(-1, -2)) / 6.0, tiny ** 2)
+  b = c / jnp.where(p > 0, p, 1.0)[..., None, None]
+  r = 0.5 * jnp.linalg.det(b)
+  phi = jnp.arccos(jnp.clip(r, -1.0 + 1e-6, 1.0 - 1e-6)) / 3.0
+  return q + 2.0 * p * jnp.cos(phi)
 
 
 
