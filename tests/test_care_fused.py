@@ -13,7 +13,7 @@ import scipy.linalg as sl
 
 from riccati_helpers import rel, spd
 from test_care_path import _scipy, smooth_precisions
-from tpgmm_jax import care_fused as cf
+from tpgmm_jax import care_fused as cf, care_path
 from tpgmm_jax.system import force_augmented_system
 
 N = 9
@@ -130,3 +130,7 @@ def test_batched_paths_match_scipy_with_fallbacks(dtype, tol):
     assert bool(jnp.all(out.converged))
     assert rel(out.S, ref) < tol
   assert int(jnp.sum(out.fallback)) > 0  # cap 1: Newton stops short, the steps fall back
+  # care_path's vmap over trajectories routed to the batched program (fused=True)
+  path = jax.jit(jax.vmap(lambda q_: care_path.solve_care_path(
+      a.astype(dtype), b.astype(dtype), q_, r.astype(dtype), fused=True)))
+  assert rel(path(jnp.asarray(q, dtype)).S, ref) < tol

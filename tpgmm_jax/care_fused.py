@@ -315,7 +315,7 @@ def _step(s1, s2, q, a, g, n, opts, while_any):
   return s1_next, s2_next, s, res, ok, nk
 
 
-def _constants(a, b, r):
+def constants(a, b, r):
   """Concrete A and G = B R^{-1} B^T as tuples of Python floats (their zero and unit entries
   are then skipped when the kernel is traced), else None each."""
   if not all(_validate.is_concrete(x) for x in (a, b, r)):
@@ -422,7 +422,12 @@ def _fall_back(out: care.CareResult, a, b, q, r, max_iter, refine, rtol, chunk):
 def _solve_paths(a, b, q, r, static):
   (consts, max_newton, newton_tol, rtol, max_iter, refine, max_doublings, backend, block,
    num_warps, fallback_chunk) = static
-  bsz, t_len, n, _ = q.shape
+  bsz = q.shape[0]
+  if backend == "pallas" and bsz % block:  # pad the batch with copies of its last lane
+    pad = jnp.repeat(q[-1:], block - bsz % block, axis=0)
+    out = _solve_paths(a, b, jnp.concatenate([q, pad]), r, static)
+    return jax.tree.map(lambda x: x[:bsz], out)
+  _, t_len, n, _ = q.shape
   a_c, g_c = consts
   g = care._gain_matrix(b, sym(r))
   first = jax.vmap(lambda q0: care._solve(a, b, q0, r, max_iter, refine, rtol))(q[:, 0])
@@ -481,7 +486,8 @@ def solve_care_paths(a, b, q, r, *, max_newton: int = 6, newton_tol: float | Non
     max_iter, refine: budgets of the full solves at t = 0 and at fallback steps.
     max_doublings: static cap on Smith's doublings per Newton update.
     backend: "auto", "pallas" (GPU) or "xla" (module docstring).
-    block, num_warps: static, the Pallas kernel's lanes per program and warps per program.
+    block, num_warps: static, the Pallas kernel's lanes per program and warps per program
+      (B is padded to a multiple of block).
     fallback_chunk: static, fallback solves per loop iteration (default max(64, B T / 256)).
 
   Returns:
@@ -490,7 +496,7 @@ def solve_care_paths(a, b, q, r, *, max_newton: int = 6, newton_tol: float | Non
 
   Raises:
     ValueError: bad shapes, non-finite (concrete) values, non-SPD R, bad budgets, unknown
-      backend, "pallas" off a GPU or B not a multiple of block.
+      backend, "pallas" off a GPU.
   """
   if np.ndim(q) != 4:
     raise ValueError(f"q: expected shape (B, T, n, n), got {np.shape(q)}")
@@ -508,12 +514,23 @@ def solve_care_paths(a, b, q, r, *, max_newton: int = 6, newton_tol: float | Non
   if backend == "pallas" and jax.default_backend() != "gpu":
     raise ValueError("backend: 'pallas' needs a GPU")
   bsz, t_len = q.shape[:2]
-  if backend == "pallas" and bsz % block:
-    raise ValueError(f"q: B = {bsz} must be a multiple of block = {block} for 'pallas'")
   newton_tol = (care_path.default_newton_tol(a.dtype) if newton_tol is None
                 else float(newton_tol))
   rtol = care.default_rtol(a.dtype) if rtol is None else float(rtol)
   chunk = fallback_chunk or max(64, bsz * t_len // 256)
-  static = (_constants(a, b, r), max_newton, newton_tol, rtol, max_iter, refine, max_doublings, backend, block,
+  static = (constants(a, b, r), max_newton, newton_tol, rtol, max_iter, refine, max_doublings, backend, block,
             num_warps, int(chunk))
   return _care_paths(a, b, q, r, static)
+
+
+def solve_batched(a, b, q, r, *, consts, max_newton, newton_tol, rtol, max_iter, refine,
+                  max_doublings: int = 24, backend: str = "auto", block: int = 32,
+                  num_warps: int = 1) -> care.CareResult:
+  """`solve_care_paths` on checked arrays, without its gradient rule (for a caller with its
+  own: `care_path.solve_care_path`'s vmap); `consts` from `constants(a, b, r)`."""
+  if backend == "auto":
+    backend = "pallas" if jax.default_backend() == "gpu" else "xla"
+  bsz, t_len = q.shape[:2]
+  chunk = max(64, bsz * t_len // 256)
+  return _solve_paths(a, b, q, r, (consts, max_newton, newton_tol, rtol, max_iter, refine,
+                                   max_doublings, backend, block, num_warps, int(chunk)))

@@ -247,22 +247,51 @@ def _fall_back(out: care.CareResult, a, b, q, r, max_iter, refine, rtol) -> care
   return jax.lax.while_loop(cond, body, (out, pending))[0]
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6, 7, 8, 9, 10))
-def _care_path(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine, doublings,
-               elementwise):
-  return _solve_path(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine, doublings,
-                     elementwise)
+def _primal(a, b, q, r, static):
+  """The forward solve: `_solve_path`, or under vmap on the fused path, `care_fused`."""
+  *path_static, fused = static
+  if fused is not None:
+    return _fused_vmappable(tuple(path_static), fused)(a, b, q, r)
+  return _solve_path(a, b, q, r, *path_static)
 
 
-def _care_path_fwd(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine, doublings,
-                   elementwise):
-  out = _solve_path(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine, doublings,
-                    elementwise)
+@functools.lru_cache(maxsize=64)
+def _fused_vmappable(path_static, consts):
+  """`_solve_path` whose vmap over trajectories (Q batched; A, B, R shared) is one
+  `care_fused` program for the batch (`jax.custom_batching.custom_vmap`); any other
+  batching vmaps `_solve_path` itself."""
+  from tpgmm_jax import care_fused
+
+  max_newton, newton_tol, rtol, max_iter, refine = path_static[:5]
+  single = lambda a, b, q, r: _solve_path(a, b, q, r, *path_static)  # noqa: E731
+  f = jax.custom_batching.custom_vmap(single)
+
+  @f.def_vmap
+  def rule(axis_size, in_batched, a, b, q, r):
+    del axis_size
+    if list(in_batched) == [False, False, True, False]:
+      out = care_fused.solve_batched(a, b, q, r, consts=consts, max_newton=max_newton,
+                                     newton_tol=newton_tol, rtol=rtol, max_iter=max_iter,
+                                     refine=refine)
+    else:
+      axes = [0 if x else None for x in in_batched]
+      out = jax.vmap(single, axes)(a, b, q, r)
+    return out, jax.tree.map(lambda _: True, out)
+
+  return f
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
+def _care_path(a, b, q, r, static):
+  return _primal(a, b, q, r, static)
+
+
+def _care_path_fwd(a, b, q, r, static):
+  out = _primal(a, b, q, r, static)
   return out, (out.S, a, b, q, r)
 
 
-def _care_path_bwd(max_newton, newton_tol, rtol, max_iter, refine, doublings, elementwise,
-                   res, cot):
+def _care_path_bwd(static, res, cot):
   s, a, b, q, r = res
   return path_vjp(s, a, b, q, r, cot.S)
 
@@ -286,7 +315,8 @@ _care_path.defvjp(_care_path_fwd, _care_path_bwd)
 
 def solve_care_path(a, b, q, r, *, max_newton: int = 24, newton_tol: float | None = None,
                     rtol: float | None = None, max_iter: int = 40, refine: int = 1,
-                    smith_doublings: int = 0, elementwise: bool = False) -> care.CareResult:
+                    smith_doublings: int = 0, elementwise: bool = False,
+                    fused: bool | None = None) -> care.CareResult:
   """Solves Eq. (21) at every step of a trajectory, warm-starting Newton from the last step.
 
   Args:
@@ -302,6 +332,11 @@ def solve_care_path(a, b, q, r, *, max_newton: int = 24, newton_tol: float | Non
     smith_doublings, elementwise: static, how each Newton step's Lyapunov equation is solved
       (`solve_lyapunov_smith`'s `doublings` and `elementwise`; 0 / False: a while loop to
       convergence with BLAS products, the CPU's fastest).
+    fused: static; under vmap over trajectories (Q batched; A, B, R shared), solve the
+      batch as one `care_fused` program (on a GPU one Pallas kernel; the same method and
+      budgets, Smith's doublings to eps within 24, failed steps falling back as here)
+      instead of vmapping the scan. Default None: on a GPU backend. Unbatched calls and
+      other batchings run the scan as without it.
 
   Returns:
     `care.CareResult` with a T axis, as the vmapped per-step solves return: S (T, n, n),
@@ -334,5 +369,12 @@ def solve_care_path(a, b, q, r, *, max_newton: int = 24, newton_tol: float | Non
   rtol = care.default_rtol(a.dtype) if rtol is None else float(rtol)
   if not isinstance(smith_doublings, int) or smith_doublings < 0:
     raise ValueError(f"smith_doublings: expected a non-negative int, got {smith_doublings!r}")
-  return _care_path(a, b, q, r, max_newton, newton_tol, rtol, max_iter, refine,
-                    smith_doublings, bool(elementwise))
+  if fused is None:
+    fused = jax.default_backend() == "gpu"
+  consts = None
+  if fused:
+    from tpgmm_jax import care_fused
+    consts = care_fused.constants(a, b, r)
+  static = (max_newton, newton_tol, rtol, max_iter, refine, smith_doublings, bool(elementwise),
+            consts)
+  return _care_path(a, b, q, r, static)
