@@ -121,4 +121,5 @@ def load_demos(config: Config, key, env) -> Demos:
   on `env` (the run's `sims.Env`, `pipeline.Context.env`)."""
   if config.demos.source == "npz":
     return from_npz(config.demos.path)
-  return from_sim(config, key, env)
+  from experiments import demo_cache
+  return demo_cache.cached(config, key, lambda: from_sim(config, key, env))
