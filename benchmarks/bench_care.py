@@ -33,7 +33,6 @@ Every row is printed as soon as it is measured.
 import argparse
 import functools
 import os
-import sys
 import time
 
 # scipy's loop runs one 9x9 problem at a time: multi-threaded BLAS only adds overhead (10x
@@ -41,29 +40,19 @@ import time
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
   os.environ.setdefault(_var, "1")
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from tpgmm_jax import runtime  # noqa: E402
 
 runtime.setup()  # before jax starts: the jaxlib 0.10 CPU flag, the intra-op pool
-from timing import time_call  # noqa: E402
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-import scipy.linalg as sl
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.linalg as sl  # noqa: E402
 
-from tpgmm_jax import care, care_path
-from tpgmm_jax.system import force_augmented_system
-
-
-def make_problems(count: int, cond_max: float, seed: int = 0) -> np.ndarray:
-  """(count, 9, 9) precision matrices `Q = Sigma^{-1}`, `Sigma = 1e-3 U diag(l) U^T`."""
-  rng = np.random.default_rng(seed)
-  u, _ = np.linalg.qr(rng.normal(size=(count, 9, 9)))
-  log_cond = rng.uniform(0.0, np.log10(cond_max), size=(count, 1))
-  eig = 10.0 ** (np.linspace(0.0, 1.0, 9)[None, :] * log_cond)  # 1 .. cond
-  q = np.einsum("bij,bj,bkj->bik", u, 1e3 / eig, u)
-  return 0.5 * (q + np.swapaxes(q, 1, 2))
+from problems import DURATION, FLOOR, precisions, random_precisions, trajectories  # noqa: E402
+from timing import Table, device_line, say, timed  # noqa: E402
+from tpgmm_jax import care, care_fused, care_path  # noqa: E402
+from tpgmm_jax.system import force_augmented_system  # noqa: E402
 
 
 def rel_err(s, ref):
@@ -94,8 +83,9 @@ def main():
                  help="comma-separated B of T-step trajectories: per-step vs path (empty: off)")
   p.add_argument("--path-dtypes", default="float32")
   p.add_argument("--max-newton", default="24",
-                 help="comma-separated path variants CAP[:dN][:e]: Newton cap (steps over it "
-                      "fall back), N written-out Smith doublings, e: elementwise products")
+                 help="comma-separated path variants: CAP[:dN][:e] (care_path: Newton cap, "
+                      "N written-out Smith doublings, e: elementwise products) or "
+                      "fused[:bBLOCK][:wWARPS][:xla][:cCAP] (care_fused, path_solver)")
   p.add_argument("--per-step-max", type=float, default=4e6,
                  help="skip the per-step baseline above this many solves (B T)")
   args = p.parse_args()
@@ -104,81 +94,93 @@ def main():
   if batches:
     independent(args, batches)
   if args.path_batch:
-    trajectories(args, [int(float(b)) for b in args.path_batch.split(",")])
+    trajectory_rows(args, [int(float(b)) for b in args.path_batch.split(",")])
 
 
-def trajectories(args, batches):
+def trajectory_rows(args, batches):
   """Per-step against path CARE on GMR trajectories (module docstring)."""
-  import bench_gains
-
   a64, b64 = (np.asarray(x) for x in force_augmented_system(3, jnp.float64))
   r64 = 0.01 * np.eye(6)
-  dev = jax.devices()[0]
-  print(f"device: {dev.platform} ({dev.device_kind}); trajectories of T = 200 steps over "
-        f"{bench_gains.DURATION:g} s, floor {bench_gains.FLOOR}, passive coupling", flush=True)
-  print("| dtype | B x T | per-step: s / solves/s | path: s / solves/s | speedup | "
-        "max rel err K vs scipy f64: per-step / path | K path vs per-step | failed (per-step / "
-        "path) | fallbacks | Newton updates mean / max |", flush=True)
-  print("|---|---|---|---|---|---|---|---|---|---|", flush=True)
+  say(device_line(f"trajectories of T = 200 steps over {DURATION:g} s, floor {FLOOR}, "
+                  "passive coupling"))
+  table = Table(["dtype", "B x T, variant", "per-step: s / solves/s", "path: s / solves/s",
+                 "speedup", "max rel err K vs scipy f64: per-step / path",
+                 "K path vs per-step", "failed (per-step / path)", "fallbacks",
+                 "Newton updates mean / max", "first call s"])
   for dtype_name in args.path_dtypes.split(","):
     dtype = jnp.dtype(dtype_name)
     a_d, b_d, r_d = (jnp.asarray(x, dtype) for x in (a64, b64, r64))
     per_step = jax.jit(jax.vmap(care.solve_care_result, (None, None, 0, None)))
-    paths = {c: jax.jit(jax.vmap(functools.partial(care_path.solve_care_path,
-                                                  **path_options(c)), (None, None, 0, None)))
-             for c in args.max_newton.split(",")}
     for batch in batches:
-      _, cov, _ = bench_gains.trajectories(batch, 200, dtype)
-      q = jnp.concatenate([bench_gains.precisions(cov[i:i + 8192], bench_gains.FLOOR,
-                                                  "passive", dtype)
+      _, cov, _ = trajectories(batch, 200, dtype)
+      q = jnp.concatenate([precisions(cov[i:i + 8192], FLOOR, "passive", dtype)
                            for i in range(0, batch, 8192)])  # chunks: bounded memory
       t_steps = q.shape[1]
       q_flat = q.reshape((-1,) + q.shape[2:])
       n = batch * t_steps
-      run_ps = n <= args.per_step_max
-      if run_ps:
-        out_ps, sec_ps, _ = time_call(per_step, a_d, b_d, q_flat, r_d, repeats=args.repeats)
-        print(f"  per-step B x T = {n:,}: {sec_ps:.4f} s, {n / sec_ps:,.0f} solves/s",
-              flush=True)
-      q0 = np.asarray(bench_gains.precisions(jnp.asarray(cov[0], jnp.float64),
-                                             bench_gains.FLOOR, "passive", dtype))
+      ps = None
+      if n <= args.per_step_max:
+        ps = timed(per_step, a_d, b_d, q_flat, r_d, repeats=args.repeats)
+        say(f"  per-step B x T = {n:,}: {ps.median_s:.4f} s, {n / ps.median_s:,.0f} solves/s")
+      q0 = np.asarray(precisions(jnp.asarray(cov[0], jnp.float64), FLOOR, "passive", dtype))
       s_ref = np.stack([sl.solve_continuous_are(a64, b64, qt, r64) for qt in q0])
-      k = lambda s: np.asarray(s, np.float64)[..., 3:, :] / 0.01  # noqa: E731  R^{-1} B^T S
-      for cap, path in paths.items():
-        row(args, dtype_name, batch, t_steps, q_flat, n, run_ps, out_ps if run_ps else None,
-            sec_ps if run_ps else None, cap, path, a_d, b_d, q, r_d, s_ref, k)
+      for spec in args.max_newton.split(","):
+        say(f"  variant {spec}: compiling and timing ...")
+        try:
+          path = path_solver(spec, a64, b64, r64, dtype)
+          pt = timed(path, q, repeats=args.repeats)
+        except Exception as e:  # a variant that does not compile here: say so, go on
+          say(f"  variant {spec}: {type(e).__name__}: {str(e)[:300]}")
+          continue
+        row(table, dtype_name, batch, t_steps, n, ps, spec, pt, s_ref)
 
 
-def path_options(spec: str) -> dict:
-  """`--max-newton` entry "CAP[:dN][:e]": max_newton, smith_doublings N, elementwise."""
-  cap, *opts = spec.split(":")
-  kw = dict(max_newton=int(cap))
+def path_solver(spec: str, a64, b64, r64, dtype):
+  """`--max-newton` entry: "CAP[:dN][:e]" (`care_path` vmapped: Newton cap, N written-out
+  Smith doublings, e elementwise products) or "fused[:bBLOCK][:wWARPS][:xla][:cCAP]"
+  (`care_fused.solve_care_paths` over the batch: lanes per program, warps, the XLA backend,
+  Newton cap). A, B, R are closed over (concrete: the fused kernel skips their zeros)."""
+  a_, b_, r_ = (np.asarray(x, dtype) for x in (a64, b64, r64))
+  name, *opts = spec.split(":")
+  if name == "fused":
+    kw = {}
+    for o in opts:
+      if o == "xla":
+        kw["backend"] = "xla"
+      elif o[0] in "bwc":
+        kw[{"b": "block", "w": "num_warps", "c": "max_newton"}[o[0]]] = int(o[1:])
+    return jax.jit(lambda q: care_fused.solve_care_paths(a_, b_, q, r_, **kw))
+  kw = dict(max_newton=int(name))
   for o in opts:
     if o.startswith("d"):
       kw["smith_doublings"] = int(o[1:])
     elif o == "e":
       kw["elementwise"] = True
-  return kw
+  solve = functools.partial(care_path.solve_care_path, **kw)
+  return jax.jit(jax.vmap(lambda q: solve(a_, b_, q, r_)))
 
 
-def row(args, dtype_name, batch, t_steps, q_flat, n, run_ps, out_ps, sec_ps, cap, path, a_d,
-        b_d, q, r_d, s_ref, k):
+def _gain(s):
+  return np.asarray(s, np.float64)[..., 3:, :] / 0.01  # K = R^{-1} B^T S, R = 0.01 I
+
+
+def row(table, dtype_name, batch, t_steps, n, ps, spec, pt, s_ref):
   """One path row: time, accuracy, fallbacks (printed at once)."""
-  out_p, sec_p, _ = time_call(path, a_d, b_d, q, r_d, repeats=args.repeats)
-  err_p = rel_err(k(out_p.S[0]), k(s_ref))
+  out_p, sec_p = pt.out, pt.median_s
+  err_p = rel_err(_gain(out_p.S[0]), _gain(s_ref))
   it = np.asarray(out_p.iterations)[:, 1:][~np.asarray(out_p.fallback)[:, 1:]]
-  if run_ps:
-    err_ps = rel_err(k(out_ps.S[:t_steps]), k(s_ref))
-    err_pp = rel_err(k(out_p.S.reshape(q_flat.shape)), k(out_ps.S))
-    ps = (f"{sec_ps:.4f} / {n / sec_ps:,.0f}", f"{sec_ps / sec_p:.1f}x", f"{err_ps:.1e}",
-          f"{err_pp:.1e}", str(int(care.count_failed(out_ps))))
+  if ps is not None:
+    sec_ps = ps.median_s
+    err_ps = rel_err(_gain(ps.out.S[:t_steps]), _gain(s_ref))
+    err_pp = rel_err(_gain(out_p.S.reshape(ps.out.S.shape)), _gain(ps.out.S))
+    cells = (f"{sec_ps:.4f} / {n / sec_ps:,.0f}", f"{sec_ps / sec_p:.1f}x", f"{err_ps:.1e}",
+             f"{err_pp:.1e}", str(int(care.count_failed(ps.out))))
   else:
-    ps = ("- (not run)", "-", "-", "-", "-")
-  print(f"| {dtype_name} | {batch:,} x {t_steps}, path {cap} | {ps[0]} | "
-        f"{sec_p:.4f} / {n / sec_p:,.0f} | {ps[1]} | {ps[2]} / "
-        f"{err_p:.1e} | {ps[3]} | {ps[4]} / "
-        f"{int(care.count_failed(out_p))} | {int(jnp.sum(out_p.fallback))} | "
-        f"{it.mean():.2f} / {it.max()} |", flush=True)
+    cells = ("- (not run)", "-", "-", "-", "-")
+  table.row(dtype_name, f"{batch:,} x {t_steps}, path {spec}", cells[0],
+            f"{sec_p:.4f} / {n / sec_p:,.0f}", cells[1], f"{cells[2]} / {err_p:.1e}", cells[3],
+            f"{cells[4]} / {int(care.count_failed(out_p))}", int(jnp.sum(out_p.fallback)),
+            f"{it.mean():.2f} / {it.max()}", f"{pt.first_s:.1f}")
 
 
 def independent(args, batches):
@@ -186,7 +188,7 @@ def independent(args, batches):
   a, b = (np.asarray(x) for x in force_augmented_system(3))
   r = 0.01 * np.eye(6)
 
-  q_all = make_problems(max(batches), args.cond_max)
+  q_all = random_precisions(max(batches), args.cond_max)
   n_ref = max(args.check, args.scipy_count)
   t0 = time.perf_counter()
   s_ref = np.stack([sl.solve_continuous_are(a, b, q, r) for q in q_all[:n_ref]])
@@ -197,15 +199,11 @@ def independent(args, batches):
       np.linalg.norm(q) + 2 * np.linalg.norm(a.T @ s) + np.linalg.norm(s @ g @ s))
       for s, q in zip(s_ref, q_all[:n_ref])])
 
-  device = jax.devices()[0]
-  print(f"device: {device.platform} ({device.device_kind}); jax {jax.__version__}; "
-        f"cond(Sigma) log-uniform in [1, {args.cond_max:.0e}]; R = 0.01 I")
-  print(f"scipy solve_continuous_are (CPU, float64, looped): {scipy_rate:,.0f} solves/s; "
-        f"max relative residual {res_scipy.max():.1e}")
-  print()
-  print("| dtype | B | time (s) | solves/s | vs scipy | max rel err S vs scipy f64 | "
-        "max rel err K | max residual | failed | max iters |")
-  print("|---|---|---|---|---|---|---|---|---|---|")
+  say(device_line(f"cond(Sigma) log-uniform in [1, {args.cond_max:.0e}]; R = 0.01 I"))
+  say(f"scipy solve_continuous_are (CPU, float64, looped): {scipy_rate:,.0f} solves/s; "
+      f"max relative residual {res_scipy.max():.1e}")
+  table = Table(["dtype", "B", "time (s)", "solves/s", "vs scipy", "max rel err S vs scipy f64",
+                 "max rel err K", "max residual", "failed", "max iters"])
   gain = lambda s: np.asarray(s, np.float64)[:, 3:, :] / 0.01  # K = R^{-1} B^T S, R = 0.01 I
   for dtype_name in args.dtypes.split(",") + (["float32+f64 step"] if args.mixed else []):
     mixed = dtype_name == "float32+f64 step"
@@ -232,17 +230,17 @@ def independent(args, batches):
       def run(q_devs=q_devs, q_64=q_64):
         return [solve_fn(a_d, b_d, q_dev, r_d, q64) for q_dev, q64 in zip(q_devs, q_64)]
 
-      outs, seconds, _ = time_call(run, repeats=args.repeats)
+      t_run = timed(run, repeats=args.repeats)
+      outs, seconds = t_run.out, t_run.median_s
       out = outs[0]
       n_chk = min(args.check, chunk)
       err = rel_err(out.S[:n_chk], s_ref[:n_chk])
       err_k = rel_err(gain(out.S[:n_chk]), gain(s_ref[:n_chk]))
       failed = sum(int(care.count_failed(o)) for o in outs)
       rate = n_chunks * chunk / seconds
-      print(f"| {dtype_name} | {batch:,} | {seconds:.4f} | {rate:,.0f} | "
-          f"{rate / scipy_rate:,.1f}x | {err:.1e} | {err_k:.1e} | "
-          f"{float(jnp.max(out.residual)):.1e} | {failed} | {int(jnp.max(out.iterations))} |",
-          flush=True)
+      table.row(dtype_name, f"{batch:,}", f"{seconds:.4f}", f"{rate:,.0f}",
+                f"{rate / scipy_rate:,.1f}x", f"{err:.1e}", f"{err_k:.1e}",
+                f"{float(jnp.max(out.residual)):.1e}", failed, int(jnp.max(out.iterations)))
 
 
 if __name__ == "__main__":

@@ -24,17 +24,13 @@ import argparse
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-import jax
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 from experiments import config as config_lib, pipeline, record, reproduce  # noqa: E402
 from experiments.progress import Progress  # noqa: E402
+from timing import Stopwatch, Table, device_line, say  # noqa: E402
 
 # Each fix of the closed loop, undone one at a time (config overrides).
 ROWS = {
@@ -70,17 +66,13 @@ def main(argv=None) -> int:
   ap.add_argument("--fast-compile", action="store_true", help="XLA's cheap optimization level")
   args = ap.parse_args(argv)
   extra = ("experiment.fast_compile=true",) if args.fast_compile else ()
-  print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax "
-        f"{jax.__version__}; config {args.config}, seeds {args.seeds}, {args.frames} frame "
-        f"pairs each", flush=True)
-  head = ("variant", "unstable", "IK failed", "tracking cm", "placement cm", "ref miss cm",
-          "release trk cm", "saturation %", "peak force N", "min k_coupled 1/s^2",
-          "max rho", "wall s")
-  print("| " + " | ".join(head) + " |")
-  print("|" + "---|" * len(head))
+  say(device_line(f"config {args.config}, seeds {args.seeds}, {args.frames} frame pairs each"))
+  table = Table(("variant", "unstable", "IK failed", "tracking cm", "placement cm",
+                 "ref miss cm", "release trk cm", "saturation %", "peak force N",
+                 "min k_coupled 1/s^2", "max rho", "wall s"))
   for row in args.rows:
-    t0 = time.perf_counter()
-    runs = [run_one(args.config, ROWS[row] + extra, s, args.frames) for s in args.seeds]
+    with Stopwatch() as sw:
+      runs = [run_one(args.config, ROWS[row] + extra, s, args.frames) for s in args.seeds]
     n = sum(r["n_rollouts"] for r in runs)
     cells = [
         row, f"{sum(r['rollouts_not_finite'] for r in runs)}/{n}",
@@ -93,8 +85,8 @@ def main(argv=None) -> int:
         f"{_mean(runs, 'peak_force'):.1f}",
         f"{min(r['stability']['min_coupled_stiffness'] for r in runs):.0f}",
         f"{max(r['stability']['max_spectral_radius'] for r in runs):.4f}",
-        f"{time.perf_counter() - t0:.0f}"]
-    print("| " + " | ".join(cells) + " |", flush=True)
+        f"{sw.s:.0f}"]
+    table.row(*cells)
   return 0
 
 

@@ -15,41 +15,18 @@ The device is whatever JAX picks (CPU here, the GPU on a GPU machine).
 
 import argparse
 import os
-import time
 
-import tpgmm_jax as tj  # noqa: E402,F401
-from tpgmm_jax import runtime  # noqa: E402
+from tpgmm_jax import runtime
 
 runtime.setup()  # before jax starts: the jaxlib 0.10 CPU flag, the intra-op pool
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
-from tpgmm_jax.frames import task_frames
-
-
-# ---------------------------------------------------------------- data
-def paper_sized_data(rng, n=5, t=1000, d_space=3, p=2):
-  """Demonstrations `[t; x; xd; f]` (D = 1 + 3 d) along noisy bell-shaped paths, and frames."""
-  time_ = np.linspace(0.0, 1.0, t)
-  bell = np.exp(-0.5 * ((time_ - 0.5) / 0.15) ** 2)
-  start = rng.normal(size=(n, d_space))
-  target = start + np.array([1.0, 0.0, 0.0]) + 0.1 * rng.normal(size=(n, d_space))
-  x = (start[:, None] + (target - start)[:, None] * time_[None, :, None]
-       + 0.3 * bell[None, :, None] * np.array([0.0, 0.0, 1.0]))
-  x = x + 0.01 * rng.normal(size=x.shape)
-  xd = np.gradient(x, time_, axis=1)
-  f = 0.5 * bell[None, :, None] * rng.normal(size=(n, 1, d_space)) + 0.01 * rng.normal(size=x.shape)
-  data = np.concatenate([np.broadcast_to(time_[None, :, None], (n, t, 1)), x, xd, f], axis=-1)
-  origins = np.stack([start, target], axis=1)[:, :p]  # (N, P, d)
-  angles = rng.uniform(-np.pi, np.pi, (n, p))
-  rot = np.zeros((n, p, d_space, d_space))
-  rot[..., 0, 0] = rot[..., 1, 1] = np.cos(angles)
-  rot[..., 0, 1], rot[..., 1, 0] = -np.sin(angles), np.sin(angles)
-  rot[..., 2, 2] = 1.0
-  A, b = jax.vmap(task_frames)(jnp.asarray(origins), jnp.asarray(rot))
-  return data, np.asarray(A), np.asarray(b)
+import tpgmm_jax as tj  # noqa: E402
+from problems import paper_sized_data  # noqa: E402
+from timing import Stopwatch, device_line, say, timed  # noqa: E402
 
 
 # ---------------------------------------------------------------- the same EM in numpy
@@ -92,17 +69,6 @@ def fit_method(name):
   return dict(method=name)
 
 
-# ---------------------------------------------------------------- timing
-def best_of(fn, repeats):
-  times = []
-  for _ in range(repeats):
-    t0 = time.perf_counter()
-    out = fn()
-    jax.block_until_ready(out)
-    times.append(time.perf_counter() - t0)
-  return min(times), out
-
-
 def main():
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--iters", type=int, default=100, help="EM iterations (fixed count)")
@@ -132,56 +98,54 @@ def main():
   X = tj.to_frames(jnp.asarray(data, dtype), jnp.asarray(A, dtype), jnp.asarray(b, dtype))
   init = tj.init_kmeans(jax.random.key(0), X, args.k, reg=args.reg)
   n, t, p, d = X.shape
-  dev = jax.devices()[0]
-  print(f"device: {dev.platform} / {dev.device_kind}   jax {jax.__version__}   dtype "
-        f"{args.dtype}   PJRT_NPROC {os.environ.get('PJRT_NPROC', '-')}", flush=True)
-  print(f"size: N={n} T={t} D={d} P={p} K={args.k}, {args.iters} EM iterations (tol=-inf), "
-        f"reg={args.reg}", flush=True)
+  say(device_line(f"dtype {args.dtype}; PJRT_NPROC {os.environ.get('PJRT_NPROC', '-')}"))
+  say(f"size: N={n} T={t} D={d} P={p} K={args.k}, {args.iters} EM iterations (tol=-inf), "
+      f"reg={args.reg}")
   fit = jax.jit(tj.fit, static_argnames=("max_iter", "method", "moments_dtype"))
   Xn = np.asarray(X).reshape(-1, p, d)
   np_s = np_hist = None
   if not args.no_numpy:
     np_args = (Xn, *(np.asarray(a) for a in init), dtype.type(args.reg), args.iters)
-    np_s, (_, np_hist) = best_of(lambda: numpy_em(*np_args), max(1, min(args.repeats, 3)))
-    print(f"| EM, numpy (one fit, {args.dtype}) | {1e3 * np_s:.1f} ms | 1.00 |", flush=True)
+    t_np = timed(lambda: numpy_em(*np_args), repeats=max(1, min(args.repeats, 3)))
+    np_s, np_hist = t_np.min_s, t_np.out[1]
+    say(f"| EM, numpy (one fit, {args.dtype}) | {1e3 * np_s:.1f} ms | 1.00 |")
   for method in methods:
     run = lambda method=method: fit(X, init, reg=args.reg, tol=-jnp.inf,  # noqa: E731
                                     max_iter=args.iters, **fit_method(method))
-    t0 = time.perf_counter()
-    jax.block_until_ready(run())
-    compile_s = time.perf_counter() - t0
-    jax_s, (model, info) = best_of(run, args.repeats)
+    t_fit = timed(run, repeats=args.repeats)
+    compile_s, jax_s, (model, info) = t_fit.first_s, t_fit.min_s, t_fit.out
     gap = ("-" if np_hist is None else
            f"{float(np.abs(np.asarray(info.log_likelihood) - np_hist).max()):.1e}")
     ratio = "-" if np_s is None else f"{np_s / jax_s:.2f}x faster than numpy"
-    print(f"| EM, jax jit, method={method} (one fit) | {1e3 * jax_s:.1f} ms | {ratio}; "
-          f"max |loglik - numpy| {gap}; compile {compile_s:.1f} s |", flush=True)
+    say(f"| EM, jax jit, method={method} (one fit) | {1e3 * jax_s:.1f} ms | {ratio}; "
+        f"max |loglik - numpy| {gap}; compile {compile_s:.1f} s |")
   if args.batch:
     keys = jax.random.split(jax.random.key(1), args.batch)
     noise = jax.vmap(lambda k: 0.01 * jax.random.normal(k, X.shape, X.dtype))(keys)
     Xb = X[None] + noise  # B perturbed copies of the dataset, on the device
-    inits = jax.jit(jax.vmap(lambda k, x: tj.init_kmeans(k, x, args.k, reg=args.reg)))(keys, Xb)
+    with Stopwatch() as sw:
+      inits = jax.block_until_ready(jax.jit(jax.vmap(
+          lambda k, x: tj.init_kmeans(k, x, args.k, reg=args.reg)))(keys, Xb))
+    say(f"k-means inits of B={args.batch}: {sw.s:.2f} s (compile included)")
     ref_ll = None
     for method in methods:
       batched = jax.jit(jax.vmap(lambda x, i, method=method: tj.fit(
           x, i, reg=args.reg, tol=-jnp.inf, max_iter=args.iters, **fit_method(method))))
-      t0 = time.perf_counter()
-      jax.block_until_ready(batched(Xb, inits))
-      batch_compile_s = time.perf_counter() - t0
-      batch_s, (_, binfo) = best_of(lambda: batched(Xb, inits), max(1, args.repeats // 2))
+      t_b = timed(batched, Xb, inits, repeats=max(1, args.repeats // 2))
+      batch_compile_s, batch_s, (_, binfo) = t_b.first_s, t_b.min_s, t_b.out
       ll = np.asarray(binfo.log_likelihood[:, -1], np.float64)
       ref_ll = ll if ref_ll is None else ref_ll
-      print(f"| EM, jax jit(vmap), method={method}, B={args.batch} | {batch_s:.3f} s "
-            f"({args.batch / batch_s:.1f} fits/s) | finite {int(jnp.sum(binfo.finite))}/"
-            f"{args.batch}; final loglik vs the first method: max |diff| "
-            f"{np.abs(ll - ref_ll).max():.1e}; compile {batch_compile_s:.1f} s |", flush=True)
+      say(f"| EM, jax jit(vmap), method={method}, B={args.batch} | {batch_s:.3f} s "
+          f"({args.batch / batch_s:.1f} fits/s) | finite {int(jnp.sum(binfo.finite))}/"
+          f"{args.batch}; final loglik vs the first method: max |diff| "
+          f"{np.abs(ll - ref_ll).max():.1e}; compile {batch_compile_s:.1f} s |")
 
 
 def nproc_sweep(args):
   """One fit per method (and numpy once) in child processes, PJRT_NPROC set to each value."""
   import subprocess
   import sys
-  print(f"CPU thread-pool sweep ({os.cpu_count()} cores): each row a fresh process", flush=True)
+  say(f"CPU thread-pool sweep ({os.cpu_count()} cores): each row a fresh process")
   for i, nproc in enumerate(args.nproc_sweep.split(",")):
     env = dict(os.environ, PJRT_NPROC=nproc)
     cmd = [sys.executable, os.path.abspath(__file__), "--methods", args.methods, "--iters",
@@ -191,9 +155,9 @@ def nproc_sweep(args):
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
     for line in out.stdout.splitlines():
       if line.startswith("| EM"):
-        print(f"PJRT_NPROC={nproc} {line}", flush=True)
+        say(f"PJRT_NPROC={nproc} {line}")
     if out.returncode:
-      print(f"PJRT_NPROC={nproc}: exit {out.returncode}: {out.stderr[-500:]}", flush=True)
+      say(f"PJRT_NPROC={nproc}: exit {out.returncode}: {out.stderr[-500:]}")
 
 
 if __name__ == "__main__":

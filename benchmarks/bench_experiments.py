@@ -22,12 +22,12 @@ runtime.setup()  # before jax starts: the jaxlib 0.10 CPU flag, the intra-op poo
 import argparse
 import json
 import tempfile
-import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from timing import Stopwatch, Table, device_line, say, timed  # noqa: E402
 
 SMALL = {
     "sweep": ("sweep.n_rollouts=64", "sweep.r_scales=[0.01, 0.1]", "sweep.ratios=[1.0]",
@@ -41,9 +41,9 @@ SMALL = {
 def run_config(name: str, overrides: tuple[str, ...], out: Path) -> tuple[dict, float]:
   """Runs a config through `experiments.run`; returns (metrics, wall seconds incl. compile)."""
   import experiments
-  t0 = time.perf_counter()
-  metrics = experiments.run(name, overrides + ("record.enabled=false",), out)
-  return metrics, time.perf_counter() - t0
+  with Stopwatch() as sw:
+    metrics = experiments.run(name, overrides + ("record.enabled=false",), out)
+  return metrics, sw.s
 
 
 def rollout_baseline(name: str, overrides: tuple[str, ...], batch: int, repeats: int = 3):
@@ -70,12 +70,7 @@ def rollout_baseline(name: str, overrides: tuple[str, ...], batch: int, repeats:
   human = jax.tree.map(lambda a: a[:batch], human)
   keys = jax.random.split(ctx.keys["rollouts"], batch)
   fn = lambda *args: sims.rollout_batch(*args)  # noqa: E731  (jit(vmap), checked inputs)
-  jax.block_until_ready(fn(env, g, task, human, keys))  # compile
-  best = np.inf
-  for _ in range(repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(env, g, task, human, keys))
-    best = min(best, time.perf_counter() - t0)
+  best = timed(fn, env, g, task, human, keys, repeats=repeats).min_s
   return batch / best, best
 
 
@@ -86,8 +81,15 @@ def main():
   p.add_argument("--set", dest="overrides", action="append", default=[],
                  help="extra config overrides for both runs (section.key=value)")
   args = p.parse_args()
-  device = jax.devices()[0]
-  rows = [("device", f"{device.platform}: {device.device_kind} x {jax.device_count()}", "", "")]
+  say(device_line())
+  table = Table(["figure", "value", "baseline", "ratio"])
+  rows = []
+
+  def add(new_rows):  # each figure printed as soon as it is measured
+    for r in new_rows:
+      rows.append(r)
+      table.row(*r)
+
   with tempfile.TemporaryDirectory() as tmp:
     for name in ("sweep", "tune"):
       if args.only and args.only != name:
@@ -98,18 +100,18 @@ def main():
         batch = int(metrics["n_rollouts_per_point"])
         base_rate, _ = rollout_baseline(name, overrides, batch)
         rate = float(metrics["rollouts_per_s"])
-        rows += [
+        add([
             ("sweep: grid points x rollouts", f"{metrics['n_grid_points']} x {batch}", "", ""),
             ("sweep: wall incl. compile (s)", f"{wall:.1f}", "", ""),
             ("sweep: compile (s)", f"{metrics['compile_s']:.1f}", "", ""),
             ("sweep: rollouts/s", f"{rate:.4g}", f"bare rollout {base_rate:.4g}",
              f"{rate / base_rate:.3f}"),
-        ]
+        ])
       else:
         n_train = int(metrics["evaluation"]["tuned"]["train"]["n_rollouts"])
         base_rate, _ = rollout_baseline(name, overrides, n_train)
         forward = n_train / base_rate
-        rows += [
+        add([
             ("tune: steps x train frames", f"{metrics['steps']} x {n_train}", "", ""),
             ("tune: wall incl. compile (s)", f"{wall:.1f}", "", ""),
             ("tune: first gradient, compiles (s)", f"{metrics['first_evaluation_s']:.2f}", "", ""),
@@ -122,12 +124,8 @@ def main():
              f"{metrics['heldout_objective_tuned']:.4g}",
              f"paper {metrics['heldout_objective_paper_r']:.4g}",
              f"{metrics['heldout_objective_tuned'] / metrics['heldout_objective_paper_r']:.3f}"),
-        ]
-  width = max(len(r[0]) for r in rows)
-  print(f"{'figure':<{width}} | {'value':>22} | {'baseline':>24} | ratio")
-  for r in rows:
-    print(f"{r[0]:<{width}} | {r[1]:>22} | {r[2]:>24} | {r[3]}")
-  print(json.dumps({"rows": rows}))
+        ])
+  say(json.dumps({"rows": rows}))
 
 
 if __name__ == "__main__":

@@ -21,15 +21,8 @@ Usage:
 """
 
 import argparse
-import os
-import sys
-import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-import tpgmm_jax as tg  # noqa: E402,F401
-from tpgmm_jax import runtime  # noqa: E402
+from tpgmm_jax import runtime
 
 runtime.setup()  # before jax starts: the jaxlib 0.10 CPU flag, the intra-op pool
 
@@ -38,48 +31,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.linalg as sl  # noqa: E402
 
-from bench_em import paper_sized_data  # noqa: E402
+import tpgmm_jax as tg  # noqa: E402
+from problems import DURATION, FLOOR, precisions, trajectories  # noqa: E402
+from timing import Table, device_line, interleaved, say  # noqa: E402
 from tpgmm_jax import care_path, gains  # noqa: E402
-
-DURATION = 10.0  # s, the paper's task
-FLOOR = (1e-4, 1e-3, 0.25)  # the shipped control.cov_floor
-
-
-def trajectories(batch: int, steps: int, dtype, seed: int = 0):
-  """(B, T, 9) GMR means, (B, T, 9, 9) covariances and dt from a fitted model, new frames."""
-  rng = np.random.default_rng(seed)
-  data, A, b = paper_sized_data(rng, n=5, t=200)
-  data = data.copy()
-  data[..., 0] *= DURATION
-  data[..., 4:7] /= DURATION  # velocities of the rescaled time
-  X = tg.to_frames(jnp.asarray(data, dtype), jnp.asarray(A, dtype), jnp.asarray(b, dtype))
-  model, _ = jax.jit(tg.fit, static_argnames="max_iter")(
-      X, tg.init_time_slices(X, 7, reg=1e-4), reg=1e-4, tol=1e-6, max_iter=100)
-  origins = np.asarray(b[0, :, 1:4])[None] + rng.uniform(-0.05, 0.05, (batch, 2, 3))
-  yaw = rng.uniform(-0.2, 0.2, (batch, 2))
-  rot = np.zeros((batch, 2, 3, 3))
-  rot[..., 0, 0] = rot[..., 1, 1] = np.cos(yaw)
-  rot[..., 0, 1], rot[..., 1, 0] = -np.sin(yaw), np.sin(yaw)
-  rot[..., 2, 2] = 1.0
-  rot = np.asarray(A[0, :, 1:4, 1:4])[None] @ rot
-  times = jnp.linspace(0.0, DURATION, steps, dtype=dtype)
-
-  def one(o, r):
-    a_new, b_new = tg.task_frames(o, r)
-    return tg.gmr_trajectory(tg.product(model, a_new, b_new), times)
-
-  mean, cov = jax.jit(jax.vmap(one))(jnp.asarray(origins, dtype), jnp.asarray(rot, dtype))
-  return mean, cov, DURATION / (steps - 1)
-
-
-def precisions(cov, floor, coupling, dtype):
-  """(..., T, 9, 9) `Q_t` as `impedance_gains` builds it (floor, coupling, Eq. (18))."""
-  if floor is not None:
-    cov = gains.floor_covariance(cov, floor)
-  if coupling == "passive":
-    cov = gains.decouple_force(cov)
-  prec = lambda c: gains.precision_from_covariance(c, gains.default_cov_reg(dtype))
-  return jax.vmap(prec)(cov.reshape((-1,) + cov.shape[-2:])).reshape(cov.shape)
 
 
 def full_gain(g):
@@ -90,19 +45,6 @@ def full_gain(g):
 
 def rel_err(k, ref):
   return float(np.max(np.linalg.norm(k - ref, axis=(-2, -1)) / np.linalg.norm(ref, axis=(-2, -1))))
-
-
-def interleaved_times(fns, *args, repeats):
-  """Median wall time of each fn(*args) after compilation, the repeats interleaved (so that
-  load from other jobs on a shared machine falls on every fn alike)."""
-  outs = {name: jax.block_until_ready(fn(*args)) for name, fn in fns.items()}
-  times = {name: [] for name in fns}
-  for _ in range(repeats):
-    for name, fn in fns.items():
-      t0 = time.perf_counter()
-      jax.block_until_ready(fn(*args))
-      times[name].append(time.perf_counter() - t0)
-  return outs, {name: float(np.median(t)) for name, t in times.items()}
 
 
 def main():
@@ -117,15 +59,11 @@ def main():
   jax.config.update("jax_enable_x64", True)
   floor = None if args.no_floor else FLOOR
   batches = [int(float(x)) for x in args.batch.split(",")]
-  dev = jax.devices()[0]
-  print(f"device: {dev.platform} ({dev.device_kind}); jax {jax.__version__}; T = {args.steps} "
-        f"control times over {DURATION:g} s; R = 0.01 I; coupling {args.coupling}; "
-        f"floor {floor}")
-  print()
-  print("| dtype | B | per-step CARE, ms/rollout | path, ms/rollout | speedup | "
-        "max rel err K path vs per-step | vs scipy f64: per-step / path | failed (per-step / "
-        "path) | Newton updates per step, mean / max |")
-  print("|---|---|---|---|---|---|---|---|---|")
+  say(device_line(f"T = {args.steps} control times over {DURATION:g} s; R = 0.01 I; "
+                  f"coupling {args.coupling}; floor {floor}"))
+  table = Table(["dtype", "B", "per-step CARE, ms/rollout", "path, ms/rollout", "speedup",
+                 "max rel err K path vs per-step", "vs scipy f64: per-step / path",
+                 "failed (per-step / path)", "Newton updates per step, mean / max"])
   for dtype_name in args.dtypes.split(","):
     dtype = jnp.dtype(dtype_name)
     r = 0.01 * jnp.eye(6, dtype=dtype)
@@ -134,7 +72,9 @@ def main():
       fns = {solver: jax.jit(jax.vmap(lambda m, c, solver=solver: gains.impedance_gains(
           m, c, r, dt=dt, cov_floor=floor, coupling=args.coupling, care_solver=solver)))
              for solver in ("per_step", "path")}
-      outs, secs = interleaved_times(fns, mean, cov, repeats=args.repeats)
+      timings = interleaved(fns, mean, cov, repeats=args.repeats)
+      outs = {k: t.out for k, t in timings.items()}
+      secs = {k: t.median_s for k, t in timings.items()}
       k_ref, k_new = full_gain(outs["per_step"]), full_gain(outs["path"])
       # scipy float64 on rollout 0, from Q_t as impedance_gains builds it (in float64)
       q0 = np.asarray(precisions(jnp.asarray(cov[0], jnp.float64), floor, args.coupling,
@@ -152,10 +92,10 @@ def main():
       iters = np.asarray(jax.jit(jax.vmap(lambda q: care_path.solve_care_path(
           a_d, b_d, q, r).iterations))(q_all)[:, 1:])
       ms = {s: 1e3 * secs[s] / batch for s in secs}
-      print(f"| {dtype_name} | {batch:,} | {ms['per_step']:.3f} | {ms['path']:.3f} | "
-            f"{ms['per_step'] / ms['path']:.1f}x | {rel_err(k_new, k_ref):.1e} | "
-            f"{err_sp[0]:.1e} / {err_sp[1]:.1e} | {failed[0]} / {failed[1]} | "
-            f"{iters.mean():.2f} / {iters.max()} |")
+      table.row(dtype_name, f"{batch:,}", f"{ms['per_step']:.3f}", f"{ms['path']:.3f}",
+                f"{ms['per_step'] / ms['path']:.1f}x", f"{rel_err(k_new, k_ref):.1e}",
+                f"{err_sp[0]:.1e} / {err_sp[1]:.1e}", f"{failed[0]} / {failed[1]}",
+                f"{iters.mean():.2f} / {iters.max()}")
 
 
 if __name__ == "__main__":

@@ -25,18 +25,17 @@ Each row is printed as soon as it is measured.
 """
 
 import argparse
-import time
 
 from tpgmm_jax import runtime  # noqa: E402
 
 runtime.setup()  # before jax starts: the jaxlib 0.10 CPU flag, the intra-op pool
-from timing import time_call  # noqa: E402
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
-from tpgmm_jax import lqr
+from timing import Stopwatch, Table, device_line, say, timed  # noqa: E402
+from tpgmm_jax import lqr  # noqa: E402
 
 N_STATE, N_CTRL = 8, 4
 PUBLISHED_US = 39.0  # DiffMPC, per solve, on a GPU (issue 24)
@@ -146,19 +145,16 @@ def main():
   p.add_argument("--modes", default="independent,posed")
   args = p.parse_args()
   jax.config.update("jax_enable_x64", True)
-  dev = jax.devices()[0]
   a, b, drift, x0 = problem_data(args.batch, seed=0)
   a_aug, b_aug = augmented(a, b, drift)
   q_diag, r_diag = np.ones(N_STATE), np.ones(N_CTRL)
   n_solves = args.batch * args.steps
-  print(f"device: {dev.platform} ({dev.device_kind}); jax {jax.__version__}; DiffMPC LQ: "
-        f"{N_STATE} states, {N_CTRL} inputs, horizon {args.horizon}, batch {args.batch} x "
-        f"{args.steps} steps = {n_solves:,} solves; published DiffMPC ~{PUBLISHED_US:.0f} us "
-        "a solve (GPU, float64)", flush=True)
+  say(device_line(f"DiffMPC LQ: {N_STATE} states, {N_CTRL} inputs, horizon {args.horizon}, "
+                  f"batch {args.batch} x {args.steps} steps = {n_solves:,} solves; published "
+                  f"DiffMPC ~{PUBLISHED_US:.0f} us a solve (GPU, float64)"))
   u_ref = dense_first_input(a, b, drift, q_diag, r_diag, x0[0], args.horizon)
-  print("| dtype | what | ms per call (median / min) | us per solve (median) | "
-        "vs published 39 us | check |", flush=True)
-  print("|---|---|---|---|---|---|", flush=True)
+  table = Table(["dtype", "what", "ms per call (median / min)", "us per solve (median)",
+                 "vs published 39 us", "check"])
   for name in args.dtypes.split(","):
     dtype = jnp.dtype(name)
     cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
@@ -179,19 +175,19 @@ def main():
               aa, bb, q1, rd, x, args.horizon, args.steps, independent, unroll),
               (0 if independent else None, 0))(qb, xs_))
 
-        fwd = jax.jit(total)
-        t0 = time.perf_counter()
-        cost, med, best = time_call(fwd, qd, xs, repeats=args.repeats)
-        print(f"| {name} | forward, {what} | {1e3 * med:.2f} / {1e3 * best:.2f} | "
-              f"{1e6 * med / n_solves:.2f} | {PUBLISHED_US / (1e6 * med / n_solves):.1f}x | "
-              f"u_0 rel err vs dense KKT {err:.1e}; cost {float(cost):.6g}; "
-              f"with compile {time.perf_counter() - t0:.0f} s |", flush=True)
+        with Stopwatch() as sw:
+          t = timed(jax.jit(total), qd, xs, repeats=args.repeats)
+        med = t.median_s
+        table.row(name, f"forward, {what}", f"{1e3 * med:.2f} / {1e3 * t.min_s:.2f}",
+                  f"{1e6 * med / n_solves:.2f}", f"{PUBLISHED_US / (1e6 * med / n_solves):.1f}x",
+                  f"u_0 rel err vs dense KKT {err:.1e}; cost {float(t.out):.6g}; with compile "
+                  f"{sw.s:.0f} s")
         if not args.no_grad:
-          grad = jax.jit(jax.grad(total))
-          g, med, best = time_call(grad, qd, xs, repeats=args.repeats)
-          print(f"| {name} | gradient wrt diag Q, {what} | {1e3 * med:.2f} / {1e3 * best:.2f} "
-                f"| {1e6 * med / n_solves:.2f} | - | finite "
-                f"{bool(np.all(np.isfinite(np.asarray(g))))} |", flush=True)
+          tg_ = timed(jax.jit(jax.grad(total)), qd, xs, repeats=args.repeats)
+          table.row(name, f"gradient wrt diag Q, {what}",
+                    f"{1e3 * tg_.median_s:.2f} / {1e3 * tg_.min_s:.2f}",
+                    f"{1e6 * tg_.median_s / n_solves:.2f}", "-",
+                    f"finite {bool(np.all(np.isfinite(np.asarray(tg_.out))))}")
 
 
 if __name__ == "__main__":

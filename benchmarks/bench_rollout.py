@@ -32,6 +32,7 @@ import numpy as np
 import sims
 from sims import ik, wam
 from sims import model as model_lib
+from timing import Table, device_line, say, timed
 from tpgmm_jax import ImpedanceGains
 from tpgmm_jax import gains as gains_lib
 
@@ -71,17 +72,10 @@ def _problem(env, b, t_steps, seed=0):
 def bench_mjx(env, b, t_steps, reps):
   tasks, humans, keys = _problem(env, b, t_steps)
   gains = _pd_gains(_reference(tasks, t_steps))
-  t0 = time.perf_counter()
-  res = sims.rollout_batch(env, gains, tasks, humans, keys)
-  jax.block_until_ready(res)
-  compile_s = time.perf_counter() - t0
-  t0 = time.perf_counter()
-  for _ in range(reps):
-    res = sims.rollout_batch(env, gains, tasks, humans, keys)
-    jax.block_until_ready(res)
-  wall = (time.perf_counter() - t0) / reps
+  t = timed(sims.rollout_batch, env, gains, tasks, humans, keys, repeats=reps)
+  res = t.out
   n_bad = sims.summarize(res.metrics)["n_not_finite"]
-  return b * t_steps * env.n_sub / wall, compile_s, n_bad, res, (tasks, humans, gains)
+  return b * t_steps * env.n_sub / t.median_s, t.first_s, n_bad, res, (tasks, humans, gains)
 
 
 # ---------------------------------------------------------------- MuJoCo C + numpy controller
@@ -213,13 +207,9 @@ def bench_grad(env, b, t_steps):
 
   vg = jax.jit(jax.value_and_grad(loss))
   x = jnp.asarray(np.log(0.01), jnp.float32)
-  t0 = time.perf_counter()
-  jax.block_until_ready(vg(x))
-  compile_s = time.perf_counter() - t0
-  t0 = time.perf_counter()
-  value, grad = vg(x)
-  jax.block_until_ready(grad)
-  return time.perf_counter() - t0, compile_s, float(value), float(grad)
+  t = timed(vg, x, repeats=1)
+  value, grad = t.out
+  return t.median_s, t.first_s, float(value), float(grad)
 
 
 def main():
@@ -234,34 +224,35 @@ def main():
   p.add_argument("--no-grad", action="store_true", help="skip the gradient step")
   a = p.parse_args()
   env = sims.make_env("wam", control_dt=CONTROL_DT, osc=OSC)
-  dev = jax.devices()[0]
   procs = os.cpu_count() or 1
-  print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, CPU cores {procs}")
-  print(f"WAM, physics dt {env.physics_dt}s, control dt {env.control_dt}s, T = {a.horizon} "
-        f"control steps ({a.horizon * env.n_sub} physics steps) per rollout, float32")
+  say(device_line())
+  say(f"WAM, physics dt {env.physics_dt}s, control dt {env.control_dt}s, T = {a.horizon} "
+      f"control steps ({a.horizon * env.n_sub} physics steps) per rollout, float32")
   rows, last = [], None
   for b in a.batch:
     sps, comp, bad, res, prob = bench_mjx(env, b, a.horizon, a.reps)
+    say(f"  MJX batch {b:,}: {sps:,.0f} env-steps/s (compile {comp:.0f} s, {bad} not finite)")
     rows.append((b, sps, comp, bad))
     last = (res, prob, b)
   n_c = a.c_rollouts or min(2 * procs, last[2])
   c_sps, c_err = bench_c(env, last[0], last[1], n_c, a.horizon, procs)
-  print(f"\nMuJoCo C + numpy controller, {procs} processes, {n_c} rollouts: "
-        f"{c_sps:,.0f} steps/s (final ee within {c_err * 1e3:.2f} mm of MJX's)")
+  say(f"MuJoCo C + numpy controller, {procs} processes, {n_c} rollouts: "
+      f"{c_sps:,.0f} steps/s (final ee within {c_err * 1e3:.2f} mm of MJX's)")
   open_sps = bench_c_open_loop(max(8, 2 * procs), a.horizon * env.n_sub, procs)
-  print(f"MuJoCo C physics alone (mujoco.rollout, open-loop ctrl, {procs} threads): "
-        f"{open_sps:,.0f} steps/s")
-  print("\n| batch | MJX env-steps/s | x MuJoCo C (all cores) | compile s | not finite |")
-  print("|---|---|---|---|---|")
+  say(f"MuJoCo C physics alone (mujoco.rollout, open-loop ctrl, {procs} threads): "
+      f"{open_sps:,.0f} steps/s")
+  table = Table(["batch", "MJX env-steps/s", "x MuJoCo C (all cores)", "compile s",
+                 "not finite"])
   for b, sps, comp, bad in rows:
-    print(f"| {b:,} | {sps:,.0f} | {sps / c_sps:.2f} | {comp:.0f} | {bad} |")
+    table.row(f"{b:,}", f"{sps:,.0f}", f"{sps / c_sps:.2f}", f"{comp:.0f}", bad)
   if a.no_grad:
     return
   g_s, g_comp, val, grad = bench_grad(env, a.grad_batch, a.grad_horizon)
-  print(f"\ngrad step (d loss / d log r through impedance_gains + MJX), batch {a.grad_batch}, "
-        f"T = {a.grad_horizon}: {g_s * 1e3:.0f} ms (compile {g_comp:.0f} s); "
-        f"forward only at that size ~ {a.grad_batch * a.grad_horizon * env.n_sub / rows[0][1] * 1e3:.0f} ms "
-        f"(from the batch-{rows[0][0]} rate); loss {val:.4g}, grad {grad:.3g}")
+  say(f"grad step (d loss / d log r through impedance_gains + MJX), batch {a.grad_batch}, "
+      f"T = {a.grad_horizon}: {g_s * 1e3:.0f} ms (compile {g_comp:.0f} s); "
+      f"forward only at that size ~ "
+      f"{a.grad_batch * a.grad_horizon * env.n_sub / rows[0][1] * 1e3:.0f} ms "
+      f"(from the batch-{rows[0][0]} rate); loss {val:.4g}, grad {grad:.3g}")
 
 
 if __name__ == "__main__":

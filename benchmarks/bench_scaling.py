@@ -19,7 +19,6 @@ the code path, not the scaling.
 
 import argparse
 import os
-import sys
 
 
 def _args():
@@ -38,19 +37,17 @@ ARGS = _args()
 if ARGS.emulate:  # before jax starts; tpgmm_jax then appends its jaxlib 0.10 flag
   os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                              f" --xla_force_host_platform_device_count={ARGS.emulate}").strip()
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from tpgmm_jax import runtime  # noqa: E402
 
 runtime.setup()  # before jax starts: the jaxlib 0.10 CPU flag, the intra-op pool
-
-import time  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments import config as config_lib, pipeline, progress, tune  # noqa: E402
+from timing import Table, device_line, say, timed  # noqa: E402
 
 
 def main() -> None:
@@ -71,32 +68,20 @@ def main() -> None:
   for n in counts:
     f = tune.make_tuner(ev, parameterization="log_diag", optimizer="adam", learning_rate=0.1,
                         n_devices=n, chunk_size=ARGS.chunk or None).evaluate
-    call = lambda: f(cost, model, batch)  # noqa: E731
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(call())
-    first = time.perf_counter() - t0
-    runs = []
-    for _ in range(ARGS.repeats):
-      t0 = time.perf_counter()
-      jax.block_until_ready(call())
-      runs.append(time.perf_counter() - t0)
-    rate = ARGS.batch / float(np.median(runs))
-    rows.append((n, first, float(np.median(runs)), rate, int(np.sum(~np.asarray(out["finite"])))))
-    print(f"  n={n}: first call {first:.1f} s, run {np.median(runs):.3f} s, "
-          f"{rate:.1f} rollouts/s", flush=True)
+    t = timed(lambda: f(cost, model, batch), repeats=ARGS.repeats)
+    rate = ARGS.batch / t.median_s
+    rows.append((n, t.first_s, t.median_s, rate, int(np.sum(~np.asarray(t.out["finite"])))))
+    say(f"  n={n}: first call {t.first_s:.1f} s, run {t.median_s:.3f} s, {rate:.1f} rollouts/s")
 
-  dev = jax.devices()[0]
   steps = len(times) * ev.env.n_sub
-  print(f"\ndevice: {dev.device_kind} ({dev.platform}) x {available}; jax {jax.__version__}; "
-        f"robot {config.rollout.robot}; B = {ARGS.batch} rollouts of {len(times)} control / "
-        f"{steps} physics steps; {config.experiment.dtype}")
-  print("| devices | first call (compile+run) s | run s | rollouts/s | physics steps/s | "
-        "speed-up vs 1 | efficiency | not finite |")
-  print("|---|---|---|---|---|---|---|---|")
+  say(device_line(f"robot {config.rollout.robot}; B = {ARGS.batch} rollouts of {len(times)} "
+                  f"control / {steps} physics steps; {config.experiment.dtype}"))
+  table = Table(["devices", "first call (compile+run) s", "run s", "rollouts/s",
+                 "physics steps/s", "speed-up vs 1", "efficiency", "not finite"])
   base = rows[0][3]
   for n, first, run_s, rate, bad in rows:
-    print(f"| {n} | {first:.1f} | {run_s:.3f} | {rate:.1f} | {rate * steps:.3g} | "
-          f"{rate / base:.2f} | {rate / (n * base):.2f} | {bad} |")
+    table.row(n, f"{first:.1f}", f"{run_s:.3f}", f"{rate:.1f}", f"{rate * steps:.3g}",
+              f"{rate / base:.2f}", f"{rate / (n * base):.2f}", bad)
 
 
 if __name__ == "__main__":

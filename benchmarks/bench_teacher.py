@@ -17,30 +17,26 @@ S x M (Fig. 6) or S x M7 (Fig. 7) reproductions with its 95 % cluster-bootstrap 
     python benchmarks/bench_teacher.py --no-fig7              # Fig. 6 only (no rollouts)
     python benchmarks/bench_teacher.py --set control.coupling=full   # another controller
 
-Values were chosen from the task (Section VI-A; `sims.demos` docstring), not tuned to the
-checks.
+Every stage but the teacher's draws is the experiments' own (`experiments.pipeline`: the
+env, EM, new frames, the Evaluator's gains through `tpgmm_jax.reproduce`), with the seed's
+keys (`pipeline.keys`). Values were chosen from the task (Section VI-A; `sims.demos`
+docstring), not tuned to the checks.
 """
 
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tpgmm_jax import runtime  # noqa: E402
+from tpgmm_jax import runtime
 
 runtime.setup()  # before jax starts: the jaxlib 0.10 CPU flag, the intra-op pool
 
 import argparse  # noqa: E402
-import time  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import sims  # noqa: E402
-import tpgmm_jax as tg  # noqa: E402
-from experiments import config as config_lib, paper_checks as pc  # noqa: E402
-from sims import demos as demos_lib, tasks as tasks_lib  # noqa: E402
-from tpgmm_jax.frames import task_frames  # noqa: E402
+from experiments import config as config_lib, paper_checks as pc, pipeline  # noqa: E402
+from sims import demos as demos_lib  # noqa: E402
+from timing import Stopwatch, Table, device_line, say  # noqa: E402
 
 # (row label, Variability fields); "default" is the shipped teacher.
 ROWS = {
@@ -72,83 +68,40 @@ ROWS = {
 N_DEMOS = 5
 
 
-def new_frames(rng, origins, rotations, m, jitter, angle, sm):
-  """m reachable frame pairs around the demonstrations' mean frames (as `experiments`)."""
-  nominal_o, nominal_r = origins.mean(0), rotations[0]
-  out_o, out_r = [], []
-  while len(out_o) < m:
-    o = nominal_o + rng.uniform(-jitter, jitter, nominal_o.shape)
-    yaw = rng.uniform(-angle, angle, 2)
-    r = np.stack([np.asarray(tasks_lib.rot_z(jnp.asarray(a))) @ nominal_r[j]
-                  for j, a in enumerate(yaw)])
-    if np.all(tasks_lib.reachable(sm, o)):
-      out_o.append(o)
-      out_r.append(r)
-  return np.stack(out_o), np.stack(out_r)
-
-
-def _gains(model, origins, rotations, times, r, dt, floor, c):
-  """Gains for frame sets (M, 2, 3), (M, 2, 3, 3) of one model, one after the other
-  (`lax.map`). Vmapped over seeds and frame sets with the fast-compile options, this stage
-  once hung on the CPU (every thread idle; jaxlib 0.10.2) where each frame set alone took
-  0.08 s; a standalone jit(vmap) over the same 16 sets without those options did not. Not
-  isolated further; one frame set at a time costs little here."""
-  def one(frames):
-    a, b = task_frames(*frames)
-    return tg.reproduce(model, a, b, times, r, dt=dt, reference=c.reference, mode=c.horizon,
-                        feedforward=c.feedforward, cov_floor=floor, coupling=c.coupling,
-                        force_gain_bound=float(c.force_gain_bound)).gains
-  return jax.lax.map(one, (origins, rotations))
-
-
-def _fit(X, k, reg, tol, max_iter):
-  return tg.fit(X, tg.init_time_slices(X, k, reg=reg), reg=reg, tol=tol, max_iter=max_iter)[0]
-
-
 class Bench:
-  """The compiled stages, shared by every row (same shapes)."""
+  """The experiment's pipeline stages (`experiments.pipeline`) for every row: the env, the EM
+  fit, new frames, the Evaluator's gains chain (`tg.reproduce`); the rows differ only in the
+  teacher's variability."""
 
-  def __init__(self, config, seeds, frames, frames7, n_steps, options):
+  def __init__(self, config, seeds, frames, frames7, n_steps):
     self.config, self.seeds, self.m, self.m7 = config, seeds, frames, frames7
-    ro, c, md = config.rollout, config.control, config.model
-    self.env = sims.make_env("wam", physics_dt=ro.physics_dt, control_dt=ro.control_dt,
-                             osc=sims.OSCConfig(shape_inertia=ro.inertia_shaping),
-                             checkpoint=False, force_feedback=ro.force_feedback)
-    self.duration, self.n_steps, self.options = config.demos.duration, n_steps, options
-    diag = c.r * np.asarray(c.shape)
-    r = jnp.diag(jnp.asarray(np.concatenate([diag, c.ratio * diag]), jnp.float32))
-    last = self.duration * (1.0 - 1.0 / n_steps)  # the demonstrations' last sample, s
-    self.times = ro.control_dt * np.arange(int(np.floor(last / ro.control_dt + 1e-9)) + 1)
-    self.fit = jax.jit(jax.vmap(lambda X: _fit(X, md.n_components, md.reg, md.tol,
-                                               md.max_iter)), compiler_options=dict(options) or None)
-    one_model = jax.jit(
-        lambda model, o, rot: _gains(model, o, rot, jnp.asarray(self.times, jnp.float32), r,
-                                     jnp.float32(ro.control_dt),
-                                     jnp.asarray(c.cov_floor, jnp.float32), c),
-        compiler_options=dict(options) or None)
-    self.gains = lambda model, o, rot: jax.tree.map(lambda *x: jnp.stack(x), *[
-        one_model(jax.tree.map(lambda a: a[i], model), o[i], rot[i]) for i in range(len(o))])
+    self.env = pipeline.make_env(config)
+    self.duration, self.n_steps = config.demos.duration, n_steps
+    self.options = tuple(sorted(sims.FAST_COMPILE.items())) if (
+        config.experiment.fast_compile) else ()
 
   def row(self, variability: dict, fig7: bool) -> dict:
     s, m, env, cfg = len(self.seeds), self.m, self.env, self.config
     v = demos_lib.Variability(**variability)
-    data, a, b, origins, rotations = [], [], [], [], []
+    gains, origins, rotations = [], [], []
     for seed in self.seeds:
-      d = sims.generate_demos(env, jax.random.PRNGKey(seed), N_DEMOS, n_samples=self.n_steps,
+      keys = pipeline.keys(seed)
+      d = sims.generate_demos(env, keys["demos"], N_DEMOS, n_samples=self.n_steps,
                               duration=self.duration, variability=v,
-                              compiler_options=dict(self.options))
+                              compiler_options=dict(self.options) or None)
       if not bool(np.all(d.finite)):
-        print(f"  seed {seed}: {int(np.sum(~np.asarray(d.finite)))} unstable demos", flush=True)
-      data.append(d.data), a.append(d.A), b.append(d.b)
-      o = np.stack([np.asarray(d.tasks.start_pos), np.asarray(d.tasks.target_pos)], 1)
-      rot = np.stack([np.asarray(d.tasks.start_rot), np.asarray(d.tasks.target_rot)], 1)
-      fo, fr = new_frames(np.random.default_rng(seed), o, rot, m, cfg.rollout.frame_jitter,
-                          cfg.rollout.angle_jitter, env.sm)
-      origins.append(fo), rotations.append(fr)
-    X = jax.vmap(tg.to_frames)(jnp.stack(data), jnp.stack(a), jnp.stack(b))
-    model = self.fit(X)
+        say(f"  seed {seed}: {int(np.sum(~np.asarray(d.finite)))} unstable demos")
+      d = d.select(np.asarray(d.finite, bool))
+      _, model, _, _ = pipeline.learn(cfg, d, keys["init"])
+      fo, fr = pipeline.new_frames(keys["frames"], *d.frame_poses(), m,
+                                   cfg.rollout.frame_jitter, cfg.rollout.angle_jitter,
+                                   sm=env.sm)
+      self.times = pipeline.control_times(d, cfg.rollout.control_dt)
+      ev = pipeline.Evaluator.from_config(cfg, self.times, env)
+      gains.append(pipeline.controllers(cfg, ev, model, fo[1:], fr[1:]).gains)
+      origins.append(fo[1:]), rotations.append(fr[1:])
+    g = jax.tree.map(lambda *x: jnp.stack(x), *gains)  # (S, M, ...)
     origins, rotations = np.stack(origins), np.stack(rotations)  # (S, M, 2, 3(, 3))
-    g = self.gains(model, jnp.asarray(origins, jnp.float32), jnp.asarray(rotations, jnp.float32))
     figs = pc.stiffness_figures(self.times, np.asarray(g.stiffness))  # (S, M)
     groups = np.repeat(np.arange(s), m)
     out = pc.summarize({k: v.reshape(-1) for k, v in figs.items()}, groups)
@@ -200,28 +153,23 @@ def main(argv=None) -> int:
   ap.add_argument("--frames7", type=int, default=4, help="of them, pushed (Fig. 7)")
   ap.add_argument("--n-steps", type=int, default=250, help="T samples per demonstration")
   ap.add_argument("--no-fig7", action="store_true", help="skip the rollouts")
-  ap.add_argument("--full-compile", action="store_true", help="XLA's full optimization")
   ap.add_argument("--set", nargs="*", default=[], help="overrides of the paper config "
                   "(section.key=value), e.g. control.coupling=full")
   args = ap.parse_args(argv)
   config, _ = config_lib.load("paper", tuple(args.set))
-  options = () if args.full_compile else tuple(sorted(sims.FAST_COMPILE.items()))
-  bench = Bench(config, args.seeds, args.frames, min(args.frames7, args.frames), args.n_steps,
-                options)
+  bench = Bench(config, args.seeds, args.frames, min(args.frames7, args.frames), args.n_steps)
   names = list(pc.CLAIMS)[:3] + ([] if args.no_fig7 else list(pc.CLAIMS)[3:])
-  print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax "
-        f"{jax.__version__}; seeds {args.seeds}, {args.frames} frame pairs each for Fig. 6, "
-        f"{bench.m7} pushed for Fig. 7; K = {config.model.n_components}, "
-        f"T = {args.n_steps}; overrides {args.set}; cell: median [95 % CI] fraction holding", flush=True)
-  print("| teacher | " + " | ".join(names) + " | wall s |")
-  print("|" + "---|" * (len(names) + 2), flush=True)
+  say(device_line(f"seeds {args.seeds}, {args.frames} frame pairs each for Fig. 6, "
+                  f"{bench.m7} pushed for Fig. 7; K = {config.model.n_components}, "
+                  f"T = {args.n_steps}; overrides {args.set}; cell: median [95 % CI] "
+                  "fraction holding"))
+  table = Table(["teacher"] + names + ["wall s"])
   for row in args.rows:
-    t0 = time.perf_counter()
-    out = bench.row(ROWS[row], not args.no_fig7)
+    with Stopwatch() as sw:
+      out = bench.row(ROWS[row], not args.no_fig7)
     cells = [_cell(out[n]) if n in out else "-" for n in names]
     note = f" ({out['riccati_failed']} CARE failed)" if out["riccati_failed"] else ""
-    print(f"| {row}{note} | " + " | ".join(cells) + f" | {time.perf_counter() - t0:.0f} |",
-          flush=True)
+    table.row(f"{row}{note}", *cells, f"{sw.s:.0f}")
   return 0
 
 

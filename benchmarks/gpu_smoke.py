@@ -14,17 +14,18 @@ import numpy as np
 import scipy.linalg
 from mujoco import mjx
 
+from timing import device_line, say
 from tpgmm_jax import force_augmented_system, solve_care_result
 
 
 def main():
-  print("jax", jax.__version__, "mujoco", mujoco.__version__, "devices", jax.devices())
+  say(device_line(f"mujoco {mujoco.__version__}; devices {jax.devices()}"))
   m = mujoco.MjModel.from_xml_string(
       '<mujoco><worldbody><body><joint type="hinge"/>'
       '<geom size=".1" contype="0" conaffinity="0"/></body></worldbody></mujoco>')
   mx = mjx.put_model(m)
   d = jax.jit(mjx.step)(mx, mjx.make_data(mx))
-  print("mjx step ok, qvel", np.asarray(d.qvel))
+  say("mjx step ok, qvel", np.asarray(d.qvel))
 
   a, b = force_augmented_system(3)
   rng = np.random.default_rng(0)
@@ -42,7 +43,7 @@ def main():
     res = f(jnp.asarray(qs, dtype))
     err = np.max(np.abs(np.asarray(res.S, np.float64) - ref) / np.max(np.abs(ref), axis=(1, 2),
                                                                        keepdims=True))
-    print(f"CARE {jnp.dtype(dtype).name} on {jax.devices()[0].platform}: max rel err {err:.2e}, "
+    say(f"CARE {jnp.dtype(dtype).name} on {jax.devices()[0].platform}: max rel err {err:.2e}, "
           f"converged {int(np.sum(np.asarray(res.converged)))}/{len(qs)}")
 
 

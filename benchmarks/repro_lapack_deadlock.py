@@ -26,14 +26,14 @@ import argparse
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
+
+from timing import Stopwatch, device_line, say
 
 ROOT = Path(__file__).resolve().parents[1]
 
 CHILD = """
-import sys, time
-sys.path.insert(0, {tests!r})
+import time
 from tpgmm_jax import runtime  # noqa: E402
 
 runtime.setup()  # before jax starts: the jaxlib 0.10 CPU flag, the intra-op pool
@@ -56,25 +56,25 @@ def main():
   p.add_argument("--calls", type=int, default=4)
   p.add_argument("--timeout", type=float, default=900.0, help="s before the child is hung")
   a = p.parse_args()
-  env = dict(os.environ, PYTHONPATH=f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
+  # the child imports test_tune: the repository and its tests folder on the child's path
+  env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+      [str(ROOT), str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")]))
   if a.threads:
     env["PJRT_NPROC"] = str(a.threads)
-  code = CHILD.format(tests=str(ROOT / "tests"), calls=a.calls)
-  t0 = time.perf_counter()
-  try:
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
-                         text=True, timeout=a.timeout)
-    lines = [ln for ln in out.stdout.splitlines() if ln.startswith("call")]
-    status = "finished" if out.returncode == 0 else f"failed (exit {out.returncode})"
-  except subprocess.TimeoutExpired as e:
-    lines = [ln for ln in (e.stdout or b"").decode().splitlines() if ln.startswith("call")]
-    status = f"HUNG (no result after {a.timeout:.0f} s)"
-  import jax
-  print(f"jax {jax.__version__}, {os.cpu_count()} cores, pool "
-        f"{a.threads or 'default (tpgmm_jax.runtime)'}: {status} after "
-        f"{time.perf_counter() - t0:.0f} s; {len(lines)} of {a.calls} calls returned")
+  code = CHILD.format(calls=a.calls)
+  with Stopwatch() as watch:
+    try:
+      out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                           text=True, timeout=a.timeout)
+      lines = [ln for ln in out.stdout.splitlines() if ln.startswith("call")]
+      status = "finished" if out.returncode == 0 else f"failed (exit {out.returncode})"
+    except subprocess.TimeoutExpired as e:
+      lines = [ln for ln in (e.stdout or b"").decode().splitlines() if ln.startswith("call")]
+      status = f"HUNG (no result after {a.timeout:.0f} s)"
+  say(device_line(f"pool {a.threads or 'default (tpgmm_jax.runtime)'}: {status} after "
+                  f"{watch.s:.0f} s; {len(lines)} of {a.calls} calls returned"))
   for ln in lines:
-    print("  " + ln)
+    say("  " + ln)
 
 
 if __name__ == "__main__":
