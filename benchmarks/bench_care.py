@@ -87,7 +87,8 @@ def main():
                       "N written-out Smith doublings, e: elementwise products) or "
                       "fused[:bBLOCK][:wWARPS][:xla][:cCAP] (care_fused, path_solver)")
   p.add_argument("--per-step-max", type=float, default=4e6,
-                 help="skip the per-step baseline above this many solves (B T)")
+                 help="the per-step baseline on at most this many of the B T solves (its rate "
+                      "scaled to all of them; 0: no baseline)")
   args = p.parse_args()
   jax.config.update("jax_enable_x64", True)
   batches = [int(float(b)) for b in args.batch.split(",") if int(float(b)) > 0]
@@ -119,9 +120,12 @@ def trajectory_rows(args, batches):
       q_flat = q.reshape((-1,) + q.shape[2:])
       n = batch * t_steps
       ps = None
-      if n <= args.per_step_max:
-        ps = timed(per_step, a_d, b_d, q_flat, r_d, repeats=args.repeats)
-        say(f"  per-step B x T = {n:,}: {ps.median_s:.4f} s, {n / ps.median_s:,.0f} solves/s")
+      if args.per_step_max > 0:  # the baseline, on the first per_step_max solves at most
+        n_ps = min(n, int(args.per_step_max) // t_steps * t_steps)
+        ps = timed(per_step, a_d, b_d, q_flat[:n_ps], r_d, repeats=args.repeats)
+        ps = ps._replace(median_s=ps.median_s * n / n_ps)  # scaled to all B x T solves
+        say(f"  per-step on {n_ps:,} of the B x T = {n:,} solves: {n / ps.median_s:,.0f} "
+            "solves/s")
       q0 = np.asarray(precisions(jnp.asarray(cov[0], jnp.float64), FLOOR, "passive", dtype))
       s_ref = np.stack([sl.solve_continuous_are(a64, b64, qt, r64) for qt in q0])
       for spec in args.max_newton.split(","):
@@ -172,7 +176,8 @@ def row(table, dtype_name, batch, t_steps, n, ps, spec, pt, s_ref):
   if ps is not None:
     sec_ps = ps.median_s
     err_ps = rel_err(_gain(ps.out.S[:t_steps]), _gain(s_ref))
-    err_pp = rel_err(_gain(out_p.S.reshape(ps.out.S.shape)), _gain(ps.out.S))
+    s_p = out_p.S.reshape((-1,) + out_p.S.shape[2:])[:ps.out.S.shape[0]]
+    err_pp = rel_err(_gain(s_p), _gain(ps.out.S))
     cells = (f"{sec_ps:.4f} / {n / sec_ps:,.0f}", f"{sec_ps / sec_p:.1f}x", f"{err_ps:.1e}",
              f"{err_pp:.1e}", str(int(care.count_failed(ps.out))))
   else:

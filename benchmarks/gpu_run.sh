@@ -44,10 +44,10 @@ for stage in "$@"; do
              cmd="python3 benchmarks/bench_care.py --batch 0 --path-batch 16384 --max-newton 24,6:d16:e --per-step-max 4e6 --repeats 3" ;;
     care_path_big) limit="${STAGE_TIMEOUT:-200}"  # the path at B = 65,536 trajectories (13M solves a call)
              cmd="python3 benchmarks/bench_care.py --batch 1e6 --dtypes float32 --check 100 --scipy-count 100 --repeats 3 --path-batch 65536 --max-newton 6,6:d16:e --per-step-max 0" ;;
-    care_fused) limit="${STAGE_TIMEOUT:-220}"  # per-step baseline, care_path's best, the kernel
-             cmd="python3 benchmarks/bench_care.py --batch 0 --path-batch 16384 --max-newton fused,6:d16:e --per-step-max 4e6 --repeats 3" ;;
-    care_fused_big) limit="${STAGE_TIMEOUT:-130}"  # the kernel at 13M solves a call
-             cmd="python3 benchmarks/bench_care.py --batch 0 --path-batch 65536 --max-newton fused,fused:b128:w4 --per-step-max 0 --repeats 3" ;;
+    care_fused) limit="${STAGE_TIMEOUT:-200}"  # the kernel at 13M solves a call, per-step on 4M
+             cmd="python3 benchmarks/bench_care.py --batch 0 --path-batch 65536 --max-newton fused --per-step-max 4e6 --repeats 3" ;;
+    care_fused_more) limit="${STAGE_TIMEOUT:-200}"  # B = 16,384: per-step, the kernel, care_path's best
+             cmd="python3 benchmarks/bench_care.py --batch 0 --path-batch 16384 --max-newton fused,6:d16:e,fused:b128:w4 --per-step-max 4e6 --repeats 3" ;;
     gains_path) limit="${STAGE_TIMEOUT:-130}"  # impedance_gains per-step vs path (on a GPU: the kernel)
              cmd="python3 benchmarks/bench_gains.py --batch 4096 --dtypes float32 --repeats 3" ;;
     care_mixed) limit="${STAGE_TIMEOUT:-90}"  # float32, then one float64 Newton step
