@@ -92,3 +92,15 @@ def pareto_front(values: np.ndarray, ok: np.ndarray) -> np.ndarray:
     dominated = np.any(np.all(others <= values[i], axis=1) & np.any(others < values[i], axis=1))
     front[i] = not dominated
   return front
+
+
+def tradeoff_points(rows: list[dict]) -> dict:
+  """The sweep's trade-off for the recording and the figures, from its csv rows: per point
+  `person` (RMS active force, N), `robot` (RMS command u, m/s^2), `tracking` (RMS, mm),
+  `ranked` and `pareto` (bool) and a `label` (K, r, ratio)."""
+  get = lambda key: np.array([r[key] for r in rows], np.float64)  # noqa: E731
+  return {"person": get("human_rms_force_mean"), "robot": get("robot_rms_command_mean"),
+          "tracking": 1e3 * get("tracking_error_mean"),
+          "ranked": np.array([r["ranked"] for r in rows], bool),
+          "pareto": np.array([r["pareto"] for r in rows], bool),
+          "label": [f"K={r['n_components']} r={r['r']:g} ratio={r['ratio']:g}" for r in rows]}

@@ -225,11 +225,37 @@ class FigureRecorder:
       ax.legend(fontsize=7)
     self._save(fig, "heldout.png")
 
+  def tradeoff(self, points):
+    """A sweep's trade-off (`evaluation.tradeoff_points`), drawn as tradeoff.png."""
+    self.store["tradeoff"] = points
+
+  def _tradeoff(self):
+    """tradeoff.png: every grid point against the person's RMS force, with the tracking
+    error and with the robot's RMS command; the Pareto front joined, failing points grey."""
+    pts = self.store["tradeoff"]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    order = np.argsort(pts["person"])
+    front = order[pts["pareto"][order]]
+    for ax, key, ylabel in ((axes[0], "tracking", "RMS tracking error (mm)"),
+                            (axes[1], "robot", "robot's RMS command u (m/s²)")):
+      fail = ~pts["ranked"]
+      ax.scatter(pts["person"][fail], pts[key][fail], c="0.7", s=14, label="outside bounds")
+      ok = pts["ranked"] & ~pts["pareto"]
+      ax.scatter(pts["person"][ok], pts[key][ok], c="tab:blue", s=14, label="ranked")
+      ax.plot(pts["person"][front], pts[key][front], "o-", c="tab:red", ms=4,
+              label="Pareto front")
+      ax.set_xlabel("person's RMS active force (N)")
+      ax.set_ylabel(ylabel)
+      ax.legend(fontsize=7)
+    fig.suptitle("What R and K trade: the person's effort against precision and the robot's")
+    self._save(fig, "tradeoff.png")
+
   def close(self):
     """Draws every figure that has data."""
     self.out_dir.mkdir(parents=True, exist_ok=True)
     for needed, draw in (("tpgmm", self._fig3), ("reference", self._fig4),
                          ("reproductions", self._fig5), ("gains", self._fig6),
-                         ("perturbations", self._fig7), ("heldout", self._heldout)):
+                         ("perturbations", self._fig7), ("heldout", self._heldout),
+                         ("tradeoff", self._tradeoff)):
       if self.store.get(needed):
         draw()

@@ -17,6 +17,8 @@ Experiments compute first and log after (a separate stage), with numpy arrays. E
                                      (Fig. 7)
   plots/rollouts/<quantity>          mean and 5-95 % band over all rollouts
   stats/<metric>                     histogram of a per-rollout metric over all rollouts
+  tradeoff/{precision,effort}/...    a sweep's points and Pareto front (person's RMS force
+                                     against tracking, mm, and against the robot's RMS u)
 
 A d-D robot's arrays are logged in the world's 3-D (`World`: the planar robot's plane is
 the x-z plane). Time series go in bulk with `send_columns` on the `time` timeline (seconds); static geometry
@@ -334,6 +336,23 @@ class Recorder:
                    ["demo |f|", "reference |f|"])
     self.views.add("heldout")
 
+  def tradeoff(self, points: dict) -> None:
+    """A sweep's trade-off (`evaluation.tradeoff_points`): each grid point against the
+    person's RMS force, once with the tracking error (mm) and once with the robot's RMS
+    command; the Pareto front red and joined, other ranked points blue, failing ones grey."""
+    rr = self.rr
+    color = np.where(points["pareto"][:, None], [[214, 39, 40]],
+                     np.where(points["ranked"][:, None], [[31, 119, 180]], [[160, 160, 160]]))
+    order = np.argsort(points["person"])
+    front = order[points["pareto"][order]]
+    for view, y in (("precision", points["tracking"]), ("effort", points["robot"])):
+      xy = np.stack([points["person"], y], axis=1)
+      self.rec.log(f"tradeoff/{view}/points", rr.Points2D(
+          xy, colors=color, radii=0.01, labels=points["label"]), static=True)
+      self.rec.log(f"tradeoff/{view}/front", rr.LineStrips2D(
+          [xy[front]], colors=[214, 39, 40], radii=0.003), static=True)
+    self.views.add("tradeoff")
+
   def text(self, entity: str, body: str) -> None:
     """A markdown document (e.g. the metrics summary)."""
     self.rec.log(entity, self.rr.TextDocument(body, media_type="text/markdown"), static=True)
@@ -355,6 +374,11 @@ class Recorder:
         if key in self.views]
     if "stats" in self.views:
       plots.append(rrb.BarChartView(origin="stats", name="Metric histograms"))
+    if "tradeoff" in self.views:
+      plots += [rrb.Spatial2DView(origin="tradeoff/precision",
+                                  name="Trade-off: person's RMS force (N) vs tracking (mm)"),
+                rrb.Spatial2DView(origin="tradeoff/effort",
+                                  name="Trade-off: person's vs robot's RMS effort")]
     left = rrb.Vertical(spatial[0], rrb.Horizontal(*frames)) if frames else spatial[0]
     return rrb.Blueprint(rrb.Horizontal(left, rrb.Tabs(*plots) if plots else rrb.Vertical(),
                                         column_shares=[3, 2]), collapse_panels=False)

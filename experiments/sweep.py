@@ -436,5 +436,5 @@ def _log(recorder, demos, times, cols, rows, top) -> None:
     ok = valid(cols)[gi]
     recorder.rollouts(f"sweep/best_g{gi}", np.asarray(times), np.zeros((0, len(times), 3)),
                       {k: cols[k][gi][ok] for k in METRICS}, {}, 0)
-  recorder.tradeoff(rows)
+  recorder.tradeoff(evaluation.tradeoff_points(rows))
   recorder.text("sweep/table", markdown(rows))

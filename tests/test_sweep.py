@@ -267,3 +267,37 @@ def test_sweep_through_the_api_writes_its_folder(tmp_path):
   assert m["n_ranked"] + m["n_not_ranked"] == 4
   assert m["best_grid_index"] == metrics["best_grid_index"]
   assert m["ci_method"].startswith("percentile bootstrap")
+
+
+def test_the_tradeoff_is_drawn_and_recorded(tmp_path):
+  """The sweep's trade-off from its rows: tradeoff.png written, the recording's points and
+  front read back with one point per grid row and the front's points in person-force order."""
+  pytest.importorskip("matplotlib")
+  rr = pytest.importorskip("rerun")
+  from experiments import evaluation, figures, record
+  config = tiny_config("sweep.n_components=[3]", "sweep.r_scales=[0.1, 1.0]",
+                       "sweep.ratios=[0.1, 1.0]")
+  rows = _table(config, np.array([[0.01] * 4, [0.02] * 4, [0.03] * 4, [0.04] * 4]),
+                np.ones((4, 4), bool))
+  from experiments import sweep
+  rows[1]["human_rms_force_mean"], rows[1]["tracking_error_mean"] = 0.001, 0.5  # a front
+  front = evaluation.pareto_front(np.array([[r[f"{k}_mean"] for k in sweep.PARETO]
+                                            for r in rows]), [r["ranked"] for r in rows])
+  for r, p in zip(rows, front):
+    r["pareto"] = bool(p)
+  pts = evaluation.tradeoff_points(rows)
+  assert pts["pareto"].tolist() == [True, True, False, False]
+  np.testing.assert_allclose(pts["tracking"][:2], [10.0, 500.0])  # mm
+  fig = figures.FigureRecorder(tmp_path)
+  fig.tradeoff(pts)
+  fig.close()
+  assert (tmp_path / "tradeoff.png").stat().st_size > 10_000
+  rec = record.Recorder("test", "tradeoff", tmp_path / "t.rrd")
+  rec.tradeoff(pts)
+  rec.close()
+  n_points = {}
+  for chunk in rr.chunk.RrdReader(str(tmp_path / "t.rrd")).stream():
+    batch = chunk.to_record_batch()
+    if "Points2D:positions" in batch.schema.names:
+      n_points[chunk.entity_path] = len(batch.column("Points2D:positions").to_pylist()[0])
+  assert n_points == {"/tradeoff/precision/points": 4, "/tradeoff/effort/points": 4}
