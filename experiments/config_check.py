@@ -109,7 +109,6 @@ def check_consistency(config: Config) -> Config:
   if abs(ratio - round(ratio)) > 1e-6:
     raise ConfigError(f"rollout.control_dt: expected a whole multiple of rollout.physics_dt = "
                       f"{config.rollout.physics_dt:g}, got {config.rollout.control_dt:g}")
-  n_ctrl = 3
   for key, shape in [("control.shape", config.control.shape)] + [
       (f"sweep.shapes[{i}]", s) for i, s in enumerate(config.sweep.shapes)]:
     if len(shape) not in (2, 3):  # d of the robot's task space: `pipeline.make_env` checks it

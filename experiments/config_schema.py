@@ -45,7 +45,7 @@ class DemosConfig:
   n_steps: int = opt(200, "T, samples recorded per demonstration (source = sim)", lo=5)
   duration: float = opt(10.0, "length of one demonstration, s (source = sim)", lo=0.0,
                         lo_open=True)
-  # The simulated teacher's sources of variability (`sims.demos.Variability`; README "The
+  # The simulated teacher's sources of variability (`sims.demos.Variability`; docs/teacher.md, "The
   # simulated teacher's sources of variability"). [] = the teacher's default rule.
   approach_timing: tuple[float, ...] = opt((), "s, half-width of the jitter of when the "
                                            "teacher's hand reaches the handle; [] = 2 % of "
@@ -79,7 +79,7 @@ class ModelConfig:
   tol: float = opt(1e-6, "EM stops when the mean per-datapoint log-likelihood gains less", lo=0.0)
   max_iter: int = opt(100, "maximum EM iterations", lo=1)
   init: str = opt("time_slices", "EM initialization: time_slices (K equal bins of time) | "
-                  "kmeans (k-means in the frames, the paper's; see README)",
+                  "kmeans (k-means in the frames, the paper's; docs/closed_loop.md)",
                   choices=("time_slices", "kmeans"))
   path: str = opt("", "a saved model.npz (a run folder's) to reuse instead of learning: its "
                   "demonstrations, TP-GMM and fit are loaded and EM is skipped (n_components "
@@ -91,7 +91,7 @@ class ControlConfig:
   r: float = opt(0.01, "scale r of the control cost R = blockdiag(R^u, R^v), Eq. (18)",
                  lo=0.0, lo_open=True)
   ratio: float = opt(0.1, "R^v : R^u, the human-effort weight relative to the robot's; sets "
-                     "K^F, hence the mass the person feels, 1 / (1 - K^F) (README, 'Compliance')",
+                     "K^F, hence the mass the person feels, 1 / (1 - K^F) (docs/compliance.md)",
                      lo=0.0, lo_open=True)
   shape: tuple[float, ...] = opt((1.0, 1.0, 1.0), "relative diagonal of R^u and R^v along "
                                  "x1, x2, x3 (multiplies r)", lo=0.0, lo_open=True, min_len=1)
@@ -110,7 +110,7 @@ class ControlConfig:
                                      "(how precisely a person places the object), a tenth "
                                      "of the carry's speed "
                                      "(10 cm/s, damping ratio <= 3), the F/T sensor's "
-                                     "resolution (0.1 N) (README, 'Compliance'); 0 disables",
+                                     "resolution (0.1 N) (docs/compliance.md); 0 disables",
                                      lo=0.0, min_len=3)
   coupling: str = opt("passive", "force-motion coupling of the gains: passive (the (x, xd)-f "
                       "cross-covariance dropped before Q, sym(K^F) <= force_gain_bound) | "
@@ -312,6 +312,7 @@ class Config:
   model: ModelConfig = ModelConfig()
   control: ControlConfig = ControlConfig()
   rollout: RolloutConfig = RolloutConfig()
+  frames: FramesConfig = FramesConfig()
   perturbation: PerturbationConfig = PerturbationConfig()
   record: RecordConfig = RecordConfig()
   sweep: SweepConfig = SweepConfig()
@@ -319,4 +320,3 @@ class Config:
   tune: TuneConfig = TuneConfig()
   verdict: VerdictConfig = VerdictConfig()
 
-  frames: FramesConfig = FramesConfig()
