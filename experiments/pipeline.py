@@ -183,7 +183,8 @@ def init_model(key, X, n_components: int, *, reg, method: str, n_active=None) ->
 
   Time bins are the default: for a time-driven reproduction (GMR on t) EM from k-means
   settled, for some seeds, on components that mix phases of the task in time, and the
-  reference missed the target by up to 13 cm at the release (README, "EM initialization").
+  reference missed the target by up to 13 cm at the release (docs/closed_loop.md, "EM
+  initialization").
   """
   if method == "time_slices":
     return tg.init_time_slices(X, n_components, reg=reg, n_active=n_active)

@@ -7,7 +7,7 @@ process with exit code 4 (`os._exit`: a thread stuck inside XLA cannot be interr
 Python's normal exit would wait for it). `timeout_s = 0` disables it.
 
 It exists because a CPU deadlock in jaxlib's batched triangular solves once hung a tuning run
-with no CPU use and no message (README, "Known issues"); it is a last resort, not a fix.
+with no CPU use and no message (docs/closed_loop.md, "Known issues"); a last resort, not a fix.
 """
 
 import os
@@ -42,7 +42,7 @@ class Watchdog:
         stream = self._stream or sys.stderr
         stream.write(f"error: {self.what}: no progress for {idle:.0f} s (limit "
                      f"{self.timeout_s:g} s, tune.step_timeout); the device call is stuck "
-                     "(see README, 'Known issues'); ending the run\n")
+                     "(see docs/closed_loop.md, 'Known issues'); ending the run\n")
         stream.flush()
         self._exit(EXIT_CODE)
         return
