@@ -7,6 +7,7 @@ object with the robot and against the robot's limits (`LIMITS`):
   position   |x| <= MAX_POSITION_M (no robot here reaches farther than about 1.5 m from its base)
   speed      |xd| and the speed of x over t <= the robot's end-effector speed
   accel      |d xd / dt| (finite differences of the recorded velocity) <= its acceleration
+             (the arms: `LIMITS`; the planar robot is sized from the demonstrations, `SIZED`)
   force      |f| <= MAX_FORCE_N (what a person pushes with both arms, with room to spare)
   frames     each frame's A holds a rotation (R R^T = I, det 1) in its position block
 
@@ -33,10 +34,16 @@ class Limits(NamedTuple):
   accel: float
 
 
-# Barrett's WAM data sheet gives about 3 m/s and 20 m/s^2 at the end effector; arm3 and the
-# planar point mass (tests and 2-D data), and any other robot, are held to the same.
+# Barrett's WAM data sheet gives about 3 m/s and 20 m/s^2 at the end effector; arm3, and any
+# robot not in SIZED, is held to the same.
 DEFAULT_LIMITS = Limits(3.0, 20.0)
-LIMITS = {"wam": DEFAULT_LIMITS, "arm3": DEFAULT_LIMITS, "planar": DEFAULT_LIMITS}
+LIMITS = {"wam": DEFAULT_LIMITS, "arm3": DEFAULT_LIMITS}
+# Robots sized from the demonstrations they learn from, by the factor on their peak speed. The
+# planar robot (`sims.robots.planar.adapt`, docs/robots.md): speed limit three times the
+# demonstrated peak speed, actuators twice the force the demonstrated motion needs (so no
+# demonstrated acceleration is beyond it). The peak here is the positions' speed over the
+# time column, not the recorded velocities', so velocities in mm/s still stand out.
+SIZED = {"planar": 3.0}
 
 UNIT = 1000.0  # ms for s, mm for m, mm/s for m/s: the mistakes looked for
 
@@ -61,16 +68,32 @@ def _rotation_error(A: np.ndarray, d: int) -> tuple[float, float]:
   return float(err), float(np.linalg.det(r).min())
 
 
+def robot_limits(robot: str, speed: np.ndarray | None) -> Limits:
+  """`robot`'s limits (`LIMITS`), or for a robot in `SIZED` the limits it is sized to for
+  demonstrations whose positions move at `speed` (m/s, any shape; None: time in wrong units,
+  nothing to size from: no limit)."""
+  if robot not in SIZED:
+    return LIMITS.get(robot, DEFAULT_LIMITS)
+  peak = float(speed.max()) if speed is not None and speed.size else float("inf")
+  return Limits(SIZED[robot] * peak, float("inf"))
+
+
 def problems(data: np.ndarray, A: np.ndarray, robot: str) -> list[str]:
   """What is implausible about demonstrations `data` (N, T, D = 1 + 3 d), frames `A`
   ((N, P, D, D) or (N, T, P, D, D)) for `robot`; [] when nothing is."""
-  limits = LIMITS.get(robot, DEFAULT_LIMITS)
   d = (data.shape[-1] - 1) // 3
   t, x, xd, f = (data[..., 0], data[..., 1:1 + d], data[..., 1 + d:1 + 2 * d],
                  data[..., 1 + 2 * d:])
   found = []
   span = float((t[:, -1] - t[:, 0]).max())
   short = float((t[:, -1] - t[:, 0]).min())
+  dt = np.diff(t, axis=1)
+  moving = dt > 0  # speed (m/s) of the positions and accel (m/s^2) of the recorded velocities
+  speed = np.linalg.norm(np.diff(x, axis=1), axis=-1)[moving] / dt[moving]
+  accel = np.linalg.norm(np.diff(xd, axis=1), axis=-1)[moving] / dt[moving]
+  limits = robot_limits(robot, speed if MIN_DURATION_S <= span <= MAX_DURATION_S else None)
+  whose = (f" (the {robot} robot's: {SIZED[robot]:g} x the positions' peak speed)"
+           if robot in SIZED else f" (the {robot}'s end-effector speed)")
   found.append(_judge("'data[..., 0]' (time) spans", span, MAX_DURATION_S, MIN_DURATION_S,
                       "ms", "s", "divided by 1000", factor=1.0))
   if MIN_DURATION_S <= span <= MAX_DURATION_S and short < MIN_DURATION_S:
@@ -80,21 +103,16 @@ def problems(data: np.ndarray, A: np.ndarray, robot: str) -> list[str]:
                       MAX_POSITION_M, 0.0, "mm", "m", "divided by 1000"))
   found.append(_judge("'data' velocities reach |xd| =",
                       float(np.linalg.norm(xd, axis=-1).max()), limits.speed, 0.0, "mm/s",
-                      "m/s", "divided by 1000", of=f" (the {robot}'s end-effector speed)"))
+                      "m/s", "divided by 1000", of=whose))
   found.append(_judge("'data' forces reach |f| =", float(np.linalg.norm(f, axis=-1).max()),
                       MAX_FORCE_N, 0.0, "mN", "N", "divided by 1000"))
-  if not any(found):  # units look right: now against the robot's own limits
-    dt = np.diff(t, axis=1)[..., None]
-    moving = dt[..., 0] > 0
-    if np.any(moving):
-      speed = np.linalg.norm(np.diff(x, axis=1), axis=-1)[moving] / dt[..., 0][moving]
-      accel = np.linalg.norm(np.diff(xd, axis=1), axis=-1)[moving] / dt[..., 0][moving]
-      if speed.max() > limits.speed:
-        found.append(f"'data' positions move at up to {speed.max():.3g} m/s over the time "
-                     f"column, faster than the {robot}'s {limits.speed:g} m/s")
-      if accel.max() > limits.accel:
-        found.append(f"'data' velocities change at up to {accel.max():.3g} m/s^2, beyond the "
-                     f"{robot}'s {limits.accel:g} m/s^2")
+  if not any(found) and speed.size:  # units look right: now against the robot's own limits
+    if speed.max() > limits.speed:
+      found.append(f"'data' positions move at up to {speed.max():.3g} m/s over the time "
+                   f"column, faster than the {robot}'s {limits.speed:g} m/s")
+    if accel.max() > limits.accel:
+      found.append(f"'data' velocities change at up to {accel.max():.3g} m/s^2, beyond the "
+                   f"{robot}'s {limits.accel:g} m/s^2")
   err, det = _rotation_error(A, d)
   if err > 1e-4 or det < 0:
     found.append(f"'A': a frame's position block A[..., 1:{1 + d}, 1:{1 + d}] is not a rotation "

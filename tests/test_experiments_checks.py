@@ -4,6 +4,7 @@ happens before jax compiles anything (each test takes about a second)."""
 
 import time
 
+import jax
 import numpy as np
 import pytest
 
@@ -119,17 +120,47 @@ def test_model_saved_for_another_robot_names_model_path_and_the_robot(tmp_path, 
   assert "rollout.robot = 'wam'" in err and "demos.path" not in err, err
 
 
-def test_planar_figures_name_figures_not_record_enabled(tmp_path, capsys):
-  """A planar sweep records nothing: --figures is refused naming --figures, even with
-  record.enabled already false."""
+@pytest.mark.parametrize("kind, extra, key", [
+    ("sweep", ["--figures", "--set", "record.enabled=false"], "--figures"),
+    ("tune", ["--set", "record.enabled=true"], "record.enabled")])
+def test_planar_sweep_and_tune_recordings_are_refused_naming_the_key(tmp_path, capsys, kind,
+                                                                     extra, key):
+  """A planar sweep or tune records nothing (quickstart and paper do, issue 19; their
+  figures: tests/test_sims_planar.py): the key that asks for a recording is refused by name,
+  --figures even with record.enabled already false."""
   data, A, b = carries(d=2)
   np.savez(tmp_path / "demos.npz", data=data, A=A, b=b)
-  code, _, err = run_cli(["run", "sweep", "--out", str(tmp_path / "out"), "--figures",
-                          "--set", "demos.source=npz", "--set",
-                          f"demos.path={tmp_path / 'demos.npz'}", "--set",
-                          "rollout.robot=planar", "--set", "record.enabled=false"], capsys)
+  code, _, err = run_cli(["run", kind, "--out", str(tmp_path / "out"), "--set",
+                          "demos.source=npz", "--set", f"demos.path={tmp_path / 'demos.npz'}",
+                          "--set", "rollout.robot=planar"] + extra, capsys)
   assert code == 2 and err.count("\n") == 1, err
-  assert "--figures:" in err and "record.enabled" not in err, err
+  assert f"{key}:" in err and "planar" in err and f"the {kind} recording" in err, err
+  if key == "--figures":
+    assert "record.enabled" not in err, err
+  assert not (tmp_path / "out").exists()
+
+
+def test_fast_planar_npz_passes_the_plausibility_check(tmp_path, capsys):
+  """The issue-19 fast carry (2 m in 1 s: 5.8 m/s, about 35 m/s^2, beyond the WAM's 3 m/s and
+  20 m/s^2) is within the planar robot's limits, which are sized from the demonstrations:
+  through the CLI it gets past the input checks to the size check (an oversize
+  rollout.n_rollouts stops it there, before anything compiles); the arms refuse it."""
+  from sims import planar_demos
+  from test_robots_scale import FAST
+  demos = planar_demos.generate(jax.random.PRNGKey(4), 12, **FAST)
+  arrays = {k: np.asarray(getattr(demos, k)) for k in ("data", "A", "b")}
+  assert np.linalg.norm(arrays["data"][..., 3:5], axis=-1).max() > 5.0
+  code, err = refused(tmp_path, capsys, arrays, "control.shape=[1, 1]",
+                      "rollout.n_rollouts=200000", robot="planar")
+  assert code == 2 and err.count("\n") == 1, err
+  assert "rollout.n_rollouts:" in err and "GB of memory" in err and "demos.path" not in err, err
+  found = plausibility.problems(arrays["data"].astype(np.float64),
+                                arrays["A"].astype(np.float64), "wam")
+  assert any("expected <= 3" in p and "m/s" in p for p in found), found
+  mm_s = arrays["data"].astype(np.float64)
+  mm_s[..., 3:5] *= 1e3  # velocities in mm/s still stand out against the positions' speed
+  found = plausibility.problems(mm_s, arrays["A"].astype(np.float64), "planar")
+  assert any("looks like mm/s" in p for p in found), found
 
 
 def test_oversize_run_is_refused_before_compiling(tmp_path, capsys):

@@ -36,8 +36,8 @@ def test_fast_carry_reproduces_on_new_frames(tmp_path):
   peak partner force < 30 N on 8 new frame sets. The control period is the physics step
   (2 ms): held for 10 ms the reference moves 5.8 cm a step (docs/robots.md).
 
-  Run through the experiment stage (`reproduce.run`) rather than the CLI, whose input check
-  (`experiments.plausibility`) holds every robot to the WAM's 3 m/s."""
+  Run through the experiment stage (`reproduce.run`); that the CLI's input check
+  (`experiments.plausibility`) lets this dataset through is tests/test_experiments_checks."""
   planar_demos.to_npz(planar_demos.generate(jax.random.PRNGKey(4), 12, **FAST),
                       tmp_path / "fast.npz")
   sets = ("experiment.fast_compile=true", "demos.source=npz",
