@@ -1,7 +1,7 @@
 """care_fused (Eq. (21) along B trajectories, lanes written out) against numpy and scipy.
 
-The lane algebra and one time step run eagerly (jax.disable_jit: a compiled step is a large
-program, minutes to compile on the CPU); the whole batched solve is the slow test. The Pallas
+The lane algebra runs eagerly (jax.disable_jit: a compiled step is a large program, minutes to
+compile on the CPU); one eager time step (~35 s) and the whole batched solve are slow tests. The Pallas
 kernel runs the same `_step` (checked on a GPU by benchmarks/bench_care.py against scipy).
 """
 
@@ -57,7 +57,7 @@ def test_lane_products_inverse_and_determinant_match_numpy():
 
 def test_lane_constants_skip_zeros():
   a, b, r = _system()
-  a_c, g_c = cf._constants(a, b, r)
+  a_c, g_c = cf.constants(a, b, r)
   assert sum(v != 0.0 for v in a_c) == 6 and sum(v != 0.0 for v in g_c) == 6
   rng = np.random.default_rng(1)
   s = np.stack([spd(rng, N, 1e3) for _ in range(LANES)])
@@ -83,10 +83,11 @@ def test_lane_smith_solves_lyapunov_and_flags_unstable():
   assert not bool(np.any(stable))
 
 
+@pytest.mark.slow
 def test_one_lane_step_matches_scipy():
   """A step from S_{t-1} (and S_{t-2}) of scipy converges to scipy's S_t in float64."""
   a, b, r = _system()
-  a_c, g_c = cf._constants(a, b, r)
+  a_c, g_c = cf.constants(a, b, r)
   rng = np.random.default_rng(3)
   q = np.stack([smooth_precisions(rng, t=200)[60:63] for _ in range(LANES)])  # (L, 3, n, n)
   s_ref = np.stack([_scipy(q_) for q_ in q])

@@ -20,6 +20,11 @@ Backends: "pallas" (a Triton kernel, GPU only; lanes per program `block`), "xla"
 lane code as one `lax.fori_loop` over t of fused elementwise XLA ops; any device, the CPU
 reference of the kernel), "auto" (pallas on a GPU, else xla).
 Gradients: `jax.custom_vjp` per step by the implicit function theorem (`care_path`'s).
+
+Status: the kernel lowers to Triton and, in Pallas' interpret mode on the CPU, equals the XLA
+backend bitwise; on an H200 (jax 0.11.2) its compile had not finished after about two
+minutes (the whole step, ~20k operations, is one kernel), so its GPU speed is unmeasured
+(benchmarks/RESULTS.md).
 """
 
 import functools

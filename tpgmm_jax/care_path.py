@@ -316,7 +316,7 @@ _care_path.defvjp(_care_path_fwd, _care_path_bwd)
 def solve_care_path(a, b, q, r, *, max_newton: int = 24, newton_tol: float | None = None,
                     rtol: float | None = None, max_iter: int = 40, refine: int = 1,
                     smith_doublings: int = 0, elementwise: bool = False,
-                    fused: bool | None = None) -> care.CareResult:
+                    fused: bool = False) -> care.CareResult:
   """Solves Eq. (21) at every step of a trajectory, warm-starting Newton from the last step.
 
   Args:
@@ -335,8 +335,9 @@ def solve_care_path(a, b, q, r, *, max_newton: int = 24, newton_tol: float | Non
     fused: static; under vmap over trajectories (Q batched; A, B, R shared), solve the
       batch as one `care_fused` program (on a GPU one Pallas kernel; the same method and
       budgets, Smith's doublings to eps within 24, failed steps falling back as here)
-      instead of vmapping the scan. Default None: on a GPU backend. Unbatched calls and
-      other batchings run the scan as without it.
+      instead of vmapping the scan. Opt-in: the kernel's GPU compile is long (over 2
+      minutes on an H200, benchmarks/RESULTS.md). Unbatched calls and other batchings run
+      the scan as without it.
 
   Returns:
     `care.CareResult` with a T axis, as the vmapped per-step solves return: S (T, n, n),
@@ -369,8 +370,6 @@ def solve_care_path(a, b, q, r, *, max_newton: int = 24, newton_tol: float | Non
   rtol = care.default_rtol(a.dtype) if rtol is None else float(rtol)
   if not isinstance(smith_doublings, int) or smith_doublings < 0:
     raise ValueError(f"smith_doublings: expected a non-negative int, got {smith_doublings!r}")
-  if fused is None:
-    fused = jax.default_backend() == "gpu"
   consts = None
   if fused:
     from tpgmm_jax import care_fused
