@@ -46,6 +46,8 @@ for stage in "$@"; do
              cmd="python3 benchmarks/bench_care.py --batch 1e6 --dtypes float32 --check 100 --scipy-count 100 --repeats 3 --path-batch 65536 --max-newton 6,6:d16:e --per-step-max 0" ;;
     care_fused) limit="${STAGE_TIMEOUT:-200}"  # the kernel at 13M solves a call, per-step on 4M
              cmd="python3 benchmarks/bench_care.py --batch 0 --path-batch 65536 --max-newton fused --per-step-max 4e6 --repeats 3" ;;
+    care_fused_compile) limit="${STAGE_TIMEOUT:-500}"  # the kernel's compile time alone (B = 64)
+             cmd="python3 benchmarks/bench_care.py --batch 0 --path-batch 64 --max-newton fused --per-step-max 0 --repeats 1" ;;
     care_fused_more) limit="${STAGE_TIMEOUT:-200}"  # B = 16,384: per-step, the kernel, care_path's best
              cmd="python3 benchmarks/bench_care.py --batch 0 --path-batch 16384 --max-newton fused,6:d16:e,fused:b128:w4 --per-step-max 4e6 --repeats 3" ;;
     gains_path) limit="${STAGE_TIMEOUT:-130}"  # impedance_gains per-step vs path (on a GPU: the kernel)
