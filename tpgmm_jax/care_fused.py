@@ -490,7 +490,8 @@ def solve_care_paths(a, b, q, r, *, max_newton: int = 6, newton_tol: float | Non
     newton_tol, rtol: as `care_path.solve_care_path`.
     max_iter, refine: budgets of the full solves at t = 0 and at fallback steps.
     max_doublings: static cap on Smith's doublings per Newton update.
-    backend: "auto", "pallas" (GPU) or "xla" (module docstring).
+    backend: "auto", "pallas" (GPU) or "xla" (module docstring). Either compiles one
+      large program: minutes for "xla" on a CPU, where `care_path` is the faster choice.
     block, num_warps: static, the Pallas kernel's lanes per program and warps per program
       (B is padded to a multiple of block).
     fallback_chunk: static, fallback solves per loop iteration (default max(64, B T / 256)).
