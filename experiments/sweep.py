@@ -28,7 +28,6 @@ G x B (point, rollout) pairs and the pushed pairs, sharded over the devices
 """
 
 import collections
-import csv
 import functools
 import itertools
 import time
@@ -41,24 +40,16 @@ import numpy as np
 
 import tpgmm_jax as tg
 from experiments import data as data_lib
-from experiments import evaluation, objective, pipeline, sharding, stats
+from experiments import evaluation, memo, objective, pipeline, sharding, stats
 from experiments.config import Config
 from experiments.pipeline import Evaluator
+from experiments.sweep_table import (  # noqa: F401  (the table's names, as the sweep's)
+    AXES, METRICS, PARETO, SUMMARY, best, failures, markdown, per_rollout_columns, table,
+    valid, write_csv)
 
 # Python-side trace counters: incremented while jax traces (never while compiled code runs),
 # so tests can check that a sweep traces, hence compiles, its program exactly once.
 TRACES = collections.Counter()
-
-AXES = ("x1", "x2", "x3")
-# Per-rollout figures in the csv's column order (objective first). The efforts are RMS
-# values (N, m/s^2) beside their integrals; felt_mass_x* are kg per kg of the unit mass.
-METRICS = ("objective", "tracking_error", "robot_rms_command", "human_rms_force",
-           "felt_mass_x1", "felt_mass_x2", "felt_mass_x3", "placement_error",
-           "release_tracking", "reference_miss", "robot_effort", "human_effort", "peak_force",
-           "saturation", "ik_error")
-# The Pareto front's figures (lower is better on each).
-PARETO = ("tracking_error", "robot_rms_command", "human_rms_force")
-
 
 class Grid(NamedTuple):
   """The G grid points (numpy).
@@ -191,15 +182,14 @@ def make_program(ev: Evaluator, push: Push, *, n_devices: int, chunk_size: int |
   return program
 
 
-_PROGRAMS: dict = {}
+_PROGRAMS = memo.Memo(4)
+_COMPILED = memo.Memo(4)
 
 
 def programs_for(config: Config, ev: Evaluator, push: Push, n_devices: int):
   """(fit, references, rollouts) jitted programs of a config and its Evaluator, memoized
-  per (config, control times, devices): repeated runs of one config in a process reuse
-  them (tests share them); one entry per distinct config, released with `clear_programs`."""
-  key = (config, ev.times, n_devices)
-  if key not in _PROGRAMS:
+  per (config, control times, devices) in a bounded memo (`experiments.memo`)."""
+  def make():
     sw, md = config.sweep, config.model
     options = pipeline.compiler_options(config.experiment.fast_compile)
     fit = jax.jit(functools.partial(fit_all, k_max=int(max(sw.n_components)),
@@ -208,10 +198,10 @@ def programs_for(config: Config, ev: Evaluator, push: Push, n_devices: int):
     refs = jax.jit(jax.vmap(jax.vmap(functools.partial(evaluation.reference_states, ev),
                                      in_axes=(None, 0, 0)), in_axes=(0, None, None)),
                    compiler_options=options)
-    _PROGRAMS[key] = fit, refs, make_program(
-        ev, push, n_devices=n_devices, fast_compile=config.experiment.fast_compile,
-        chunk_size=sw.chunk_size or None)
-  return _PROGRAMS[key]
+    return fit, refs, make_program(ev, push, n_devices=n_devices,
+                                   fast_compile=config.experiment.fast_compile,
+                                   chunk_size=config.sweep.chunk_size or None)
+  return _PROGRAMS.get((config, ev.times, n_devices), make)
 
 
 def clear_programs() -> None:
@@ -220,109 +210,16 @@ def clear_programs() -> None:
   _COMPILED.clear()
 
 
-_COMPILED: dict = {}
-
-
 def compile_once(program, args):
   """`program.lower(*args).compile()`, memoized per program and argument shapes/dtypes (the
   compile time is measured apart from the run, and paid once per process)."""
   sig = str(jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype), args))
-  key = (program, sig)  # the program itself (not its id): kept alive, never confused
-  if key not in _COMPILED:
-    _COMPILED[key] = program.lower(*args).compile()
-  return _COMPILED[key]
-
-
-def valid(metrics: dict) -> np.ndarray:
-  """(..., B) bool: the rollouts that count (stable, and started where asked)."""
-  ok = np.asarray(metrics["finite"], bool)
-  return ok & np.asarray(metrics.get("ik_ok", np.ones_like(ok)), bool)
-
-
-def per_rollout_columns(out: dict, duration: float) -> dict:
-  """The METRICS columns (G, B) from the program's figures (RMS efforts, felt mass per axis)."""
-  cols = {k: np.asarray(v) for k, v in out.items() if k != "felt_mass"}
-  cols["robot_rms_command"] = np.sqrt(np.asarray(out["robot_effort"], np.float64) / duration)
-  cols["human_rms_force"] = np.sqrt(np.asarray(out["human_effort"], np.float64) / duration)
-  felt = np.asarray(out["felt_mass"], np.float64)
-  cols.update({f"felt_mass_{a}": felt[..., j] for j, a in enumerate(AXES)})
-  return cols
-
-
-def failures(row: dict, sw) -> list[str]:
-  """Why a row is outside the sweep's physical bounds (`sweep.max_*`), one line per bound."""
-  out = []
-  if row["n_not_finite"] > sw.max_unstable:
-    out.append(f"{row['n_not_finite']} unstable > sweep.max_unstable = {sw.max_unstable}")
-  if row["n_valid"] < sw.min_finite_fraction * row["n_rollouts"] or row["n_valid"] == 0:
-    out.append(f"{row['n_valid']} of {row['n_rollouts']} valid < sweep.min_finite_fraction "
-               f"= {sw.min_finite_fraction:g}")
-  for key, col, unit in (("max_placement", "placement_error", " m"),
-                         ("max_saturation", "saturation", ""),
-                         ("max_peak_force", "peak_force", " N")):
-    v, bound = row[f"{col}_mean"], getattr(sw, key)
-    if np.isfinite(v) and v > bound:
-      out.append(f"{col} {v:.4g}{unit} > sweep.{key} = {bound:g}{unit} ({v / bound:.3g}x)")
-  return out
-
-
-def table(grid: Grid, metrics: dict, bic: np.ndarray, confidence: float, sw,
-          deviations: np.ndarray | None = None, push: Push | None = None) -> list[dict]:
-  """One row per grid point: the grid values, counts, BIC of its K, mean and CI per metric,
-  the push deviation per axis (mm per 10 N), `fails` (`failures`), `ranked`, `pareto`.
-
-  Args:
-    metrics: METRICS and finite, ik_ok, riccati_ok, each (G, B). sw: the SweepConfig.
-    deviations: (G, A, n) m, the pushed lanes (`make_program`); push: their Push.
-  """
-  rows = []
-  ok_all = valid(metrics)
-  for gi in range(len(grid.r)):
-    ok = ok_all[gi]
-    row = {"grid_index": gi, "n_components": int(grid.n_components[gi]),
-           "r": float(grid.r[gi]), "ratio": float(grid.ratio[gi])}
-    row.update({f"shape_x{a + 1}": float(grid.shape[gi, a]) for a in range(3)})
-    row.update(n_rollouts=int(ok.size), n_valid=int(ok.sum()),
-               n_not_finite=int(np.sum(~np.asarray(metrics["finite"][gi], bool))),
-               n_riccati_failed=int(np.sum(~np.asarray(metrics["riccati_ok"][gi], bool))),
-               bic=float(bic[grid.k_index[gi]]))
-    for name in METRICS:  # J over every rollout (a failed one scores the penalty)
-      use = np.ones_like(ok) if name == "objective" else ok
-      mean, lo, hi, _ = stats.bootstrap_interval(metrics[name][gi], use, confidence)
-      row.update({f"{name}_mean": mean, f"{name}_ci_lo": lo, f"{name}_ci_hi": hi})
-    for a, axis in enumerate(push.axes if push else ()):
-      per10 = 1e3 * 10.0 / push.magnitude * np.asarray(deviations[gi, a], np.float64)
-      fin = np.isfinite(per10)
-      mean, lo, hi, _ = stats.bootstrap_interval(np.where(fin, per10, 0.0), fin, confidence)
-      row.update({f"push_x{axis}_mm_per_10N_mean": mean, f"push_x{axis}_mm_per_10N_ci_lo": lo,
-                  f"push_x{axis}_mm_per_10N_ci_hi": hi})
-    fails = failures(row, sw)
-    row.update(ranked=not fails, fails="; ".join(fails))
-    rows.append(row)
-  front = evaluation.pareto_front(
-      np.array([[r[f"{k}_mean"] for k in PARETO] for r in rows]), [r["ranked"] for r in rows])
-  for r, p in zip(rows, front):
-    r["pareto"] = bool(p)
-  return rows
-
-
-def best(rows: list[dict]) -> dict | None:
-  """The ranked row of the lowest mean objective (None when no row is ranked)."""
-  ranked = [r for r in rows if r["ranked"] and np.isfinite(r["objective_mean"])]
-  return min(ranked, key=lambda r: r["objective_mean"]) if ranked else None
-
-
-def write_csv(rows: list[dict], path: Path) -> None:
-  """Writes the rows (same keys each) as a csv with a header."""
-  with open(path, "w", newline="") as f:
-    writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
+  return _COMPILED.get((program, sig), lambda: program.lower(*args).compile())
 
 
 def prepare(ctx: pipeline.Context, demos: data_lib.Demos):
   """Host-side inputs: grid, control times, B randomized frames and noise keys."""
-  config, dtype = ctx.config, ctx.dtype
+  config = ctx.config
   ro, sw = config.rollout, config.sweep
   grid = make_grid(config)
   pipeline.check_components(int(grid.k_values.max()), demos, "sweep.n_components")
@@ -412,19 +309,6 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
     with progress.stage("logging"):
       _log(recorder, demos, times, cols, rows, top)
   return metrics
-
-
-SUMMARY = ("grid_index", "n_components", "r", "ratio", "ranked", "pareto", "objective_mean",
-           "tracking_error_mean", "robot_rms_command_mean", "human_rms_force_mean",
-           "felt_mass_x1_mean", "felt_mass_x3_mean")
-
-
-def markdown(rows: list[dict], cols=SUMMARY) -> str:
-  """The rows as a markdown table (`cols` present in the rows)."""
-  cols = [c for c in cols if c in rows[0]]
-  fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
-  lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-  return "\n".join(lines + ["| " + " | ".join(fmt(r[k]) for k in cols) + " |" for r in rows])
 
 
 def _log(recorder, demos, times, cols, rows, top) -> None:

@@ -43,7 +43,7 @@ import optax
 
 import sims
 import tpgmm_jax as tg
-from experiments import evaluation, objective, pipeline, sharding, watchdog
+from experiments import evaluation, memo, objective, pipeline, sharding, watchdog
 from experiments.tune_report import (  # noqa: F401  (paired_improvement: the tests')
     batch_report, markdown, paired_improvement, summary, term_gradients)
 
@@ -166,24 +166,23 @@ def make_tuner(ev: pipeline.Evaluator, *, parameterization: str, optimizer: str,
                params_sharding=jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
 
 
-_TUNERS: dict = {}
+_TUNERS = memo.Memo(4)
 
 
 def tuner_for(ctx: pipeline.Context, times) -> tuple[pipeline.Evaluator, Tuner]:
   """The Evaluator (with `tune.checkpoint`) and the Tuner of a resolved config, memoized per
-  config and control times, so repeated runs of one config in a process reuse the compiled
-  functions (tests share them); `clear_tuners` releases them."""
+  config and control times in a bounded memo (`experiments.memo`): repeated runs of one
+  config in a process reuse the compiled functions; `clear_tuners` releases them."""
   config, tu = ctx.config, ctx.config.tune
-  key = (config, tuple(float(t) for t in times))
-  if key not in _TUNERS:
+
+  def make():
     env = dataclasses.replace(ctx.env, checkpoint=tu.checkpoint)
     ev = pipeline.Evaluator.from_config(config, times, env)
     n_devices = pipeline.check_devices(tu.n_devices, "tune.n_devices")
-    _TUNERS[key] = ev, make_tuner(ev, parameterization=tu.parameterization,
-                                  optimizer=tu.optimizer, learning_rate=tu.learning_rate,
-                                  n_devices=n_devices, n_basis=tu.n_basis,
-                                  fast_compile=config.experiment.fast_compile)
-  return _TUNERS[key]
+    return ev, make_tuner(ev, parameterization=tu.parameterization, optimizer=tu.optimizer,
+                          learning_rate=tu.learning_rate, n_devices=n_devices,
+                          n_basis=tu.n_basis, fast_compile=config.experiment.fast_compile)
+  return _TUNERS.get((config, tuple(float(t) for t in times)), make)
 
 
 def clear_tuners() -> None:

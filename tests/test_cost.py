@@ -45,9 +45,8 @@ def test_time_basis_with_equal_rows_is_constant_r():
   r_t = np.asarray(cost.r_from_time_basis(theta, cost.bernstein_basis(jnp.asarray(t), 5)))
   np.testing.assert_allclose(r_t, np.broadcast_to(np.diag(np.exp(log_diag)), (T, 6, 6)),
                              rtol=1e-12)
-  g_t = gains.impedance_gains(ref, cov, r_t, dt=DT, care_solver="per_step")
-  g_c = gains.impedance_gains(ref, cov, np.diag(np.exp(log_diag)), dt=DT,
-                              care_solver="per_step")
+  solve = jax.jit(lambda r: gains.impedance_gains(ref, cov, r, dt=DT, care_solver="per_step"))
+  g_t, g_c = solve(jnp.asarray(r_t)), solve(jnp.asarray(np.diag(np.exp(log_diag))))
   for name in ("stiffness", "damping", "force_gain", "feedforward"):
     np.testing.assert_allclose(getattr(g_t, name), getattr(g_c, name), rtol=1e-9, atol=1e-9)
 

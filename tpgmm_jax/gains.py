@@ -15,11 +15,8 @@ the closed loop). For a consistent reference (`xdbar = xbar'`, `tg.time_referenc
 expected force.
 
 Force coupling (`coupling`, docs/compliance.md): "passive" (default) drops the (x, xd)-f
-cross-covariance before Q and bounds `lambda_max(sym K^F)` by `force_gain_bound`, so
-`sym(I - K^F) >= 0`: the force port never pushes back harder than it is pushed. "full" is
-Eq. (18) as the paper writes it (K^F reaches 3-9 on the demonstrations, which reverses the
-causality that produced them). Per axis, `K^F = 1 - a^2 / (a^2 + a K^V + K^P)`: R^v : R^u
-sets the mass `1 / (1 - K^F)` the person feels (`tg.felt_mass`).
+cross-covariance before Q and bounds `lambda_max(sym K^F)` by `force_gain_bound`, so the
+force port never pushes back harder than it is pushed; "full" is Eq. (18) as the paper has it.
 
 Modes, one function each (`impedance_gains` validates, builds the cost, dispatches):
   "infinite" (`infinite_horizon_gains`): Eq. (21) at every step, as the paper; the CARE by
@@ -29,13 +26,6 @@ Modes, one function each (`impedance_gains` validates, builds the cost, dispatch
   "finite_ode" (`finite_ode_gains`): the continuous Riccati ODE backwards by RK4
     (`lqr.riccati_ode`); raise `substeps` for stiff costs.
   Both finite modes end with the infinite-horizon solution of the last step.
-
-Example:
-  >>> T = 100
-  >>> gains = impedance_gains(jnp.zeros((T, 9)), jnp.tile(1e-2 * jnp.eye(9), (T, 1, 1)),
-  ...                         0.01 * jnp.eye(6), dt=0.01)
-  >>> gains.stiffness.shape
-  (100, 3, 3)
 """
 
 from typing import NamedTuple
