@@ -119,6 +119,16 @@ class ControlConfig:
                                 "of sym(K^F) (0.9: the person never feels more than 10 times the "
                                 "unit mass; 1: the robot may cancel a push, never push back)",
                                 lo=0.0, lo_open=True)
+  phase: str = opt("time", "what drives the reproduction: time (GMR on t, the paper) | hsmm "
+                   "(each control step's reference and gains from the TP-HSMM forward "
+                   "variable updated on the sensed x, xd, f; experiments.phase, docs/hsmm.md)",
+                   choices=("time", "hsmm"))
+  hsmm_beta: float = opt(0.1, "hsmm: temper of the observation term (0-1]: consecutive "
+                         "control steps are correlated, 1 counts each as independent",
+                         lo=0.0, lo_open=True, hi=1.0)
+  hsmm_bandwidth: float = opt(3.0, "hsmm: bandwidth of the phase filter (1/s): how fast the "
+                              "reference's phase follows the forward variable's", lo=0.0,
+                              lo_open=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,6 +173,18 @@ class RolloutConfig:
   speed_limit: float = opt(0.0, "speed beyond which a rollout counts as unstable (the arms: "
                            "joint rad/s, 0 = 50; planar: m/s, 0 = three times the "
                            "demonstrated peak speed)", lo=0.0)
+  partner_tempo: tuple[float, ...] = opt((), "[lo, hi], the partner's carrying speed "
+                                         "relative to the demonstrations, drawn per rollout "
+                                         "(1 = as demonstrated); [] = 1", lo=0.0, lo_open=True)
+  partner_pause: tuple[float, ...] = opt((), "s, [lo, hi] of a halt of the partner's plan at "
+                                         "the middle of their carry, drawn per rollout; [] = "
+                                         "none", lo=0.0)
+  target_shift: tuple[float, ...] = opt((), "m, [dx, dy, dz] the target frame moves by during "
+                                        "the carry (the product of Gaussians follows it at "
+                                        "every control step; the partner sees it); [] = none")
+  target_shift_time: float = opt(5.0, "s, when the target starts to move", lo=0.0)
+  target_shift_duration: float = opt(0.5, "s, how long the move takes (minimum jerk; 0: a "
+                                     "jump)", lo=0.0)
 
 
 @dataclasses.dataclass(frozen=True)

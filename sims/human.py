@@ -47,6 +47,13 @@ class HumanParams(NamedTuple):
     pulse_start, pulse_end: (M,) s, perturbation intervals; pulse_force: (M, 3) N, world.
     follow: () in [0, 1], model (a)'s plan: 0 its own bell-shaped path, 1 the learned
       reference and its force (model (d)).
+    tempo: () the partner's speed relative to the demonstrations (1: as demonstrated); the
+      carry [path_start, path_end] and the release are already stretched by it
+      (`with_tempo`); kept to map the partner's clock back to the demonstrations' (`progress`).
+    pause_start, pause_length: () s, model (a)'s plan halts for `pause_length` from
+      `pause_start` (`plan_time`; 0: no pause).
+    goal_shift: (d,) m, the target's move that the partner sees (`moved_target`);
+      shift_time: () s, when it starts; shift_duration: () s, how long it takes (0: a jump).
   """
 
   grasp_time: jax.Array
@@ -63,6 +70,12 @@ class HumanParams(NamedTuple):
   pulse_end: jax.Array
   pulse_force: jax.Array
   follow: jax.Array
+  tempo: jax.Array
+  pause_start: jax.Array
+  pause_length: jax.Array
+  goal_shift: jax.Array
+  shift_time: jax.Array
+  shift_duration: jax.Array
 
 
 def make_human(duration: float, *, peak_height: float = 0.12, stiffness: float = 300.0,
@@ -84,7 +97,66 @@ def make_human(duration: float, *, peak_height: float = 0.12, stiffness: float =
   forces = f([p[2] for p in pulses]) if pulses else jnp.zeros((0, dim), dtype)
   return HumanParams(f(0.25 * duration), f(0.78 * duration), f(0.06 * duration),
                      f(0.30 * duration), f(0.70 * duration), f(peak_height), f(lateral),
-                     f(stiffness), f(damping), f(optimal), starts, ends, forces, f(follow))
+                     f(stiffness), f(damping), f(optimal), starts, ends, forces, f(follow),
+                     f(1.0), f(0.0), f(0.0), jnp.zeros(dim, dtype), f(0.0), f(0.0))
+
+
+def with_tempo(h: HumanParams, tempo, pause_start=0.0, pause_length=0.0) -> HumanParams:
+  """The partner `h` (any leading batch) carrying at `tempo` x the demonstrations' speed,
+  with an optional halt of their plan.
+
+  The carry still starts at `path_start`; it lasts `(path_end - path_start) / tempo`, and the
+  release and the end of the plan move by the carry's extra time plus the pause (the person
+  lets go as long after arriving as before). `tempo`, `pause_*`: () or (B,).
+  """
+  dt = h.path_end.dtype
+  tempo = jnp.asarray(tempo, dt)
+  pause_length = jnp.asarray(pause_length, dt)
+  carry = h.path_end - h.path_start
+  extra = carry / tempo - carry + pause_length
+  return h._replace(path_end=h.path_end + extra - pause_length, release_time=h.release_time
+                    + extra, tempo=h.tempo * tempo,
+                    pause_start=jnp.broadcast_to(jnp.asarray(pause_start, dt), h.tempo.shape),
+                    pause_length=jnp.broadcast_to(pause_length, h.tempo.shape))
+
+
+def with_target_shift(h: HumanParams, shift, time, duration=0.0) -> HumanParams:
+  """The partner `h` seeing the target move by `shift` (d,) m from `time` s over `duration` s
+  (minimum-jerk; 0: a jump)."""
+  dt = h.path_end.dtype
+  lead = h.tempo.shape
+  return h._replace(goal_shift=jnp.broadcast_to(jnp.asarray(shift, dt), h.goal_shift.shape),
+                    shift_time=jnp.broadcast_to(jnp.asarray(time, dt), lead),
+                    shift_duration=jnp.broadcast_to(jnp.asarray(duration, dt), lead))
+
+
+def shift_fraction(t, time, duration) -> jax.Array:
+  """() in [0, 1]: how much of a frame's move (from `time` s over `duration` s, minimum jerk;
+  a step when duration is 0) has happened at t."""
+  step = (t >= time).astype(jnp.result_type(t, float))
+  ramp = min_jerk((t - time) / jnp.maximum(duration, 1e-6))
+  return jnp.where(duration > 0, ramp, step)
+
+
+def moved_target(h: HumanParams, target_pos, t) -> jax.Array:
+  """(d,) the target as the partner sees it at t: `target_pos + shift_fraction(t) goal_shift`."""
+  return target_pos + shift_fraction(t, h.shift_time, h.shift_duration) * h.goal_shift
+
+
+def plan_time(h: HumanParams, t) -> jax.Array:
+  """() the clock of model (a)'s plan: t, held during the pause."""
+  return t - jnp.clip(t - h.pause_start, 0.0, h.pause_length)
+
+
+def progress(h: HumanParams, t) -> jax.Array:
+  """() s: the partner's true progress in the demonstrations' time at t: where along the
+  demonstrated carry the partner's plan is (t before the carry; the carry's own clock times
+  `tempo` inside it; after it, the demonstrated end plus the time since)."""
+  tp = plan_time(h, t)
+  demo_end = h.path_start + (h.path_end - h.path_start) * h.tempo
+  inside = h.path_start + (tp - h.path_start) * h.tempo
+  return jnp.where(tp < h.path_start, tp, jnp.where(tp <= h.path_end, inside,
+                                                     demo_end + tp - h.path_end))
 
 
 def sample_humans(key: jax.Array, n: int, duration: float, *, height=(0.08, 0.16),
@@ -154,7 +226,8 @@ def check_human(human: HumanParams) -> None:
   m = human.pulse_start.shape[-1] if human.pulse_start.ndim else -1
   d = human.pulse_force.shape[-1] if human.pulse_force.ndim >= 2 else 3
   for name, value in human._asdict().items():
-    want = {"pulse_start": (m,), "pulse_end": (m,), "pulse_force": (m, d)}.get(name, ())
+    want = {"pulse_start": (m,), "pulse_end": (m,), "pulse_force": (m, d),
+            "goal_shift": (d,)}.get(name, ())
     _validate.check_shape(f"human.{name}", value, lead + want)
     _validate.check_finite(f"human.{name}", value)
 
@@ -242,7 +315,7 @@ def reference_force(h: HumanParams, reference, p_handle, v_handle, offset) -> ja
 def carry_force(h: HumanParams, t, p_handle, v_handle, p0, p1, reference=None, offset=0.0):
   """Model (a) (own plan from p0 to p1) blended with model (d) by `h.follow`: (d,) N.
   `reference` (3d,): the control step's `[xbar; xdbar; fbar]` (None: model (a) only)."""
-  f_a = path_force(h, t, p_handle, v_handle, p0, p1)
+  f_a = path_force(h, plan_time(h, t), p_handle, v_handle, p0, p1)
   if reference is None:
     return f_a
   f_d = reference_force(h, reference, p_handle, v_handle, offset)

@@ -93,8 +93,20 @@ class Metrics(NamedTuple):
 
 
 class RolloutResult(NamedTuple):
+  """traj: Trajectory (T leading); metrics: Metrics; online: None (time-driven gains), or
+  the phase-driven run's per-step record (`OnlineRecord`, T leading)."""
+
   traj: Trajectory
   metrics: Metrics
+  online: object = None
+
+
+class OnlineRecord(NamedTuple):
+  """The per-control-step output of an online controller (T leading): gains (ImpedanceGains
+  without riccati), info (the controller's report, e.g. `tpgmm_jax.online.PhaseInfo`)."""
+
+  gains: ImpedanceGains
+  info: object
 
 
 class State(NamedTuple):
@@ -140,6 +152,15 @@ class Carry(NamedTuple):
   ok: jax.Array
   sums: Sums
   rec: Sample
+
+
+class OnlineCarry(NamedTuple):
+  """The loop's state with an online controller: the inner `Carry`, the controller's
+  state and zeta (3d,) the last sensed `[x; xd; f]` (the previous physics step's)."""
+
+  inner: Carry
+  control: object
+  zeta: jax.Array
 
 
 def check_gains(gains: ImpedanceGains, d: int = 3, batch: tuple = (), finite: bool = True
@@ -229,7 +250,7 @@ def metrics(env, traj: Trajectory, reference, target_pos, release_time, sums: Su
 
 
 def rollout(robot, env, gains: ImpedanceGains, task, human: human_lib.HumanParams,
-            key: jax.Array, q0: jax.Array | None = None) -> RolloutResult:
+            key: jax.Array, q0: jax.Array | None = None, online=None) -> RolloutResult:
   """One closed-loop rollout of T control steps (T = len(gains.reference)) of `robot` (its
   module: `start`, `physics_step`) on `env`.
 
@@ -242,9 +263,13 @@ def rollout(robot, env, gains: ImpedanceGains, task, human: human_lib.HumanParam
       object is lifted and set down.
     key: PRNG key (sensor noise).
     q0: (nv,) initial joints (the arms; default: IK to `gains.reference[0, :d]`).
+    online: None (the gains as given, held per control step), or a controller computing each
+      step's gains from what the robot senses (`sims.phase.Online`: `init()`, `step(state,
+      zeta, t) -> (state, ImpedanceGains row, info)`); `gains` then gives T and the start
+      (`reference[0]`) only. The metrics' reference is then the online one.
 
   Returns:
-    RolloutResult with Trajectory (T, ...) and Metrics ().
+    RolloutResult with Trajectory (T, ...), Metrics () and, with `online`, its OnlineRecord.
   """
   n_steps = check_gains(gains, env.dim)
   human_lib.check_human(human)
@@ -271,14 +296,25 @@ def rollout(robot, env, gains: ImpedanceGains, task, human: human_lib.HumanParam
                 jnp.maximum(c.sums.peak_force, live * safe_norm(s.f)))
     rec = jax.tree.map(lambda r, n: jnp.where(sub == 0, n, r), c.rec, s)
     new = Carry(_freeze(ok, st.state, c.state), jnp.where(ok, f_b, c.f_b), ok, sums, rec)
-    return _like(new, c), None
+    return _like(new, c), s
 
   def control_step(carry, xs):
     g, step, key_t = xs
     t0 = step * env.control_dt
-    body = lambda c, sub: physics_step(c, sub, g, t0, key_t)  # noqa: E731
+    body = lambda c, sub: (physics_step(c, sub, g, t0, key_t)[0], None)  # noqa: E731
     carry, _ = jax.lax.scan(body, carry, jnp.arange(env.n_sub))
     return carry, carry.rec
+
+  def online_step(oc: OnlineCarry, xs):
+    step, key_t = xs
+    t0 = step * env.control_dt
+    ctrl, g, info = online.step(oc.control, _detach(oc.inner.ok, oc.zeta), t0)
+    g = _cast(g._replace(riccati=None), dtype)
+    body = lambda c, sub: physics_step(c, sub, g, t0, key_t)  # noqa: E731
+    carry, s = jax.lax.scan(body, oc.inner, jnp.arange(env.n_sub))
+    zeta = jnp.concatenate([s.x[-1], s.xd[-1], s.f[-1]])
+    zeta = jnp.where(carry.ok, zeta, oc.zeta)
+    return OnlineCarry(carry, ctrl, zeta), (carry.rec, OnlineRecord(g, info))
 
   if env.checkpoint:
     control_step = jax.checkpoint(control_step)
@@ -287,10 +323,23 @@ def rollout(robot, env, gains: ImpedanceGains, task, human: human_lib.HumanParam
                 zeros)
   zero = jnp.zeros((), dtype)
   carry0 = Carry(state0, zeros, jnp.asarray(True), Sums(zero, zero, zero, zero), rec0)
+  if online is not None:
+    if env.checkpoint:
+      online_step = jax.checkpoint(online_step)
+    zeta0 = jnp.concatenate([gains.reference[0, :env.dim], zeros, zeros])
+    xs = (jnp.arange(n_steps), jax.random.split(key, n_steps))
+    last, (rec, orec) = jax.lax.scan(online_step, OnlineCarry(carry0, online.init(), zeta0),
+                                     xs)
+    last = last.inner
+    traj = Trajectory(jnp.arange(n_steps, dtype=dtype) * env.control_dt, *rec)
+    target = human_lib.moved_target(human, task.target_pos, human.release_time)
+    return RolloutResult(traj, metrics(env, traj, orec.gains.reference, target,
+                                       human.release_time, last.sums, ik_err, last.ok), orec)
   xs = (gains, jnp.arange(n_steps), jax.random.split(key, n_steps))
   last, rec = jax.lax.scan(control_step, carry0, xs)
   traj = Trajectory(jnp.arange(n_steps, dtype=dtype) * env.control_dt, *rec)
-  return RolloutResult(traj, metrics(env, traj, gains.reference, task.target_pos,
+  target = human_lib.moved_target(human, task.target_pos, human.release_time)
+  return RolloutResult(traj, metrics(env, traj, gains.reference, target,
                                      human.release_time, last.sums, ik_err, last.ok))
 
 

@@ -227,7 +227,8 @@ def physics_step(env: PlanarEnv, s: State, const, g, t, task, human, f_b, key) -
   u = control.impedance_command(g, zeta)
   tau = osc_force(env, d, u, s.reading)
   grip = jnp.where(t < human.grasp_time, x, s.grip)
-  f_a = human_lib.carry_force(human, t, x, xd, grip, task.target_pos, g.reference,
+  f_a = human_lib.carry_force(human, t, x, xd, grip, human_lib.moved_target(
+      human, task.target_pos, t), g.reference,
                               jnp.zeros_like(x))
   f_h = human_lib.applied_force(human, t, f_a, f_b) + human_lib.push_force(human, t)
   d_new = step(env, d, tau, f_h)

@@ -1,0 +1,231 @@
+"""Issue 22's closed loop: the partner's tempo, pause and moved target (`sims.human`), the
+per-step pieces of the phase-driven reproduction (`tpgmm_jax.online`) against the
+time-driven chain and plain restatements, and the loop's online path against its
+time-driven path (planar robot, float64)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sims
+import tpgmm_jax as tg
+from sims import human as human_lib, planar_demos
+from sims import phase as sims_phase
+from sims.robots import loop, planar
+from tpgmm_jax import online
+from tpgmm_jax.frames import task_frames
+from tpgmm_jax.hsmm import TPHSMM, init_forward, _forward_step
+
+F64 = jnp.float64
+
+
+def test_tempo_and_pause_stretch_the_plan_and_progress_maps_back():
+  h = sims.make_human(10.0, dtype=F64)
+  for tempo, pause in ((1.0, 0.0), (0.7, 0.0), (1.3, 0.0), (0.8, 0.6)):
+    ht = human_lib.with_tempo(h, tempo, pause_start=4.0, pause_length=pause)
+    carry = float(h.path_end - h.path_start)
+    np.testing.assert_allclose(float(ht.path_end - ht.path_start), carry / tempo, rtol=1e-12)
+    np.testing.assert_allclose(float(ht.release_time - ht.path_end),
+                               float(h.release_time - h.path_end) + pause, rtol=1e-12)
+    # the plan at t of the slowed partner is the demonstrated plan at their progress(t)
+    p0, p1 = jnp.zeros(3, F64), jnp.asarray([0.4, 0.1, 0.0], F64)
+    for t in np.linspace(0.0, 10.0, 41):
+      pt = human_lib.plan_time(ht, t)
+      got = human_lib.bell_path(pt, ht.path_start, ht.path_end, p0, p1, h.peak_height)[0]
+      want = human_lib.bell_path(human_lib.progress(ht, t), h.path_start, h.path_end, p0, p1,
+                                 h.peak_height)[0]
+      np.testing.assert_allclose(got, want, atol=1e-12)
+  # defaults leave the partner's clock and goal exactly as they were
+  t = jnp.asarray(3.3, F64)
+  assert float(human_lib.plan_time(h, t)) == 3.3
+  assert float(human_lib.progress(h, t)) == 3.3
+  x = jnp.asarray([0.1, 0.2, 0.3], F64)
+  assert np.array_equal(np.asarray(human_lib.moved_target(h, x, t)), np.asarray(x))
+
+
+def test_target_shift_is_a_minimum_jerk_move_or_a_step():
+  h = human_lib.with_target_shift(sims.make_human(10.0, dtype=F64), [0.1, 0.0, -0.05], 5.0,
+                                  0.5)
+  x = jnp.zeros(3, F64)
+  np.testing.assert_allclose(human_lib.moved_target(h, x, 4.9), 0.0)
+  np.testing.assert_allclose(human_lib.moved_target(h, x, 5.25), [0.05, 0.0, -0.025],
+                             atol=1e-12)
+  np.testing.assert_allclose(human_lib.moved_target(h, x, 5.6), [0.1, 0.0, -0.05])
+  assert float(online.shift_fraction(jnp.asarray(4.99), 5.0, 0.0)) == 0.0
+  assert float(online.shift_fraction(jnp.asarray(5.0), 5.0, 0.0)) == 1.0
+
+
+@pytest.fixture(scope="module")
+def planar_model():
+  demos = planar_demos.generate(jax.random.PRNGKey(1), 5, n_samples=100, duration=4.0,
+                                dtype=F64)
+  X = tg.to_frames(demos.data, demos.A, demos.b)
+  model, _ = tg.fit(X, tg.init_time_slices(X, 6, reg=1e-4), reg=1e-4, tol=1e-7, max_iter=100)
+  o, r = planar_demos.sample_frames(jax.random.PRNGKey(7), 2, 2, dtype=F64)
+  return demos, X, model, o, r
+
+
+def test_phase_reference_is_gmr_on_time_at_the_phase(planar_model):
+  _, _, model, o, r = planar_model
+  a, b = task_frames(o[0], r[0])
+  gmm = tg.product(model, a, b)
+  tau = jnp.asarray(1.7, F64)
+  mean, cov = tg.gmr_trajectory(gmm, tau[None])
+  state, rate, c = online.phase_reference(gmm, tau, jnp.asarray(0.6, F64))
+  np.testing.assert_allclose(state[:2], mean[0, :2], atol=1e-12)
+  np.testing.assert_allclose(state[2:4], 0.6 * mean[0, 2:4], atol=1e-12)
+  np.testing.assert_allclose(state[4:], mean[0, 4:], atol=1e-12)
+  np.testing.assert_allclose(c, cov[0], atol=1e-12)
+  # the rate: xdbar itself in the position rows, rho^2 / rho times GMR's t-derivative
+  eps = 1e-6
+  dm = (tg.gmr_trajectory(gmm, (tau + eps)[None])[0] - tg.gmr_trajectory(
+      gmm, (tau - eps)[None])[0])[0] / (2 * eps)
+  np.testing.assert_allclose(rate[:2], state[2:4], atol=1e-12)
+  np.testing.assert_allclose(rate[2:4], 0.36 * dm[2:4], rtol=1e-6, atol=1e-8)
+  np.testing.assert_allclose(rate[4:], 0.6 * dm[4:], rtol=1e-6, atol=1e-8)
+
+
+def test_step_gains_equal_the_trajectory_gains_row(planar_model):
+  _, _, model, o, r = planar_model
+  a, b = task_frames(o[0], r[0])
+  times = jnp.linspace(0.0, 4.0, 41, dtype=F64)
+  mean, cov = tg.gmr_trajectory(tg.product(model, a, b), times)
+  rate = jnp.gradient(mean, 0.1, axis=0)
+  rr = 0.01 * jnp.eye(4, dtype=F64)
+  opts = dict(cov_floor=(4e-6, 1e-2, 0.01), coupling="passive", force_gain_bound=0.9)
+  full = tg.impedance_gains(mean, cov, rr, dt=0.1, reference_rate=rate,
+                            care_solver="per_step", **opts)
+  for t in (3, 20, 37):
+    one = online.step_gains(mean[t], rate[t], cov[t], rr, **opts)
+    for name in ("stiffness", "damping", "force_gain", "feedforward", "human_gain"):
+      np.testing.assert_allclose(getattr(one, name), getattr(full, name)[t], rtol=1e-9,
+                                 atol=1e-9)
+
+
+def test_moving_reference_with_fixed_frames_is_the_time_reference(planar_model):
+  _, _, model, o, r = planar_model
+  a, b = task_frames(o[0], r[0])
+  times = jnp.arange(0, 401, dtype=F64) * 0.01
+  want = tg.time_reference(tg.product(model, a, b), times, 0.01, "smooth", (4e-6, 1e-2))
+  got = online.moving_time_reference(model, a, jnp.broadcast_to(b, (401,) + b.shape), times,
+                                     0.01, (4e-6, 1e-2))
+  for w, g in zip(want, got):
+    np.testing.assert_allclose(g, w, atol=1e-9)
+
+
+def test_forward_phase_without_observations_runs_at_the_durations_clock():
+  # a left-right chain of durations 30, 50, 40 steps (std 2), onsets at their cumulative sums
+  k, dt = 3, 0.01
+  means = jnp.zeros((k, 1, 7), F64).at[:, 0, 0].set(jnp.asarray([0.15, 0.55, 1.0]))
+  gmm = tg.TPGMM(jnp.full(k, 1 / k, F64), means, jnp.tile(jnp.eye(7, dtype=F64), (k, 1, 1, 1)))
+  trans = jnp.asarray([[0, 1, 0], [0, 0, 1], [0, 0, 1]], F64)
+  hs = TPHSMM(gmm, jnp.asarray([1.0, 0, 0], F64), trans, jnp.asarray([30.0, 50.0, 40.0], F64),
+              jnp.zeros(k, F64), jnp.full(k, 2.0, F64))
+  pm = online.PhaseModel(hs, jnp.tile(jnp.eye(7, dtype=F64), (1, 1, 1)), jnp.zeros((1, 7), F64),
+                         jnp.zeros((1, 7), F64), 0.0, 0.0, online.state_onsets(hs, dt),
+                         jnp.ones(2, F64), jnp.eye(4, dtype=F64), 1.0, dt, 3.0, 2.0)
+  np.testing.assert_allclose(pm.onset, [0.0, 0.3, 0.8], atol=1e-12)
+  s = init_forward(hs, 120)
+  for step in range(1, 101):
+    s = _forward_step(hs, s, None, None)
+    tau, _ = online.forward_phase(pm, s, None)
+    # mid-segment the phase is the clock (the age distribution is sharp there)
+    if step in (10, 20, 45, 60, 95):
+      np.testing.assert_allclose(float(tau), step * dt, atol=0.015)
+
+
+class _Replay:
+  """An online controller that replays given gains (the time-driven path in online form)."""
+
+  def __init__(self, gains, dt):
+    self.g, self.dt = gains, dt
+
+  def init(self):
+    return jnp.zeros((), jnp.int32)
+
+  def step(self, i, zeta, t):
+    return i + 1, jax.tree.map(lambda v: v[i], self.g), ()
+
+
+def test_online_loop_replaying_the_gains_is_the_time_driven_loop(planar_model):
+  _, _, model, o, r = planar_model
+  a, b = task_frames(o[0], r[0])
+  times = jnp.arange(0, 401, dtype=F64) * 0.01
+  rep = tg.reproduce(model, a, b, times, 0.01 * jnp.eye(4, dtype=F64), dt=0.01,
+                     cov_floor=(4e-6, 1e-2, 0.01))
+  g = rep.gains._replace(riccati=None, converged=None)
+  env = planar.make_env(control_dt=0.01, dtype=F64)
+  h = sims.make_human(4.0, dim=2, dtype=F64)
+  task = sims.Task(o[0, 0], r[0, 0], o[0, 1], r[0, 1])
+  key = jax.random.PRNGKey(3)
+  want = jax.jit(lambda g: loop.rollout(planar, env, g, task, h, key))(g)
+  got = jax.jit(lambda g: loop.rollout(planar, env, g, task, h, key,
+                                       online=_Replay(g, 0.01)))(g)
+  for w, v in zip(want.traj, got.traj):
+    np.testing.assert_allclose(v, w, rtol=0, atol=1e-12)
+  for w, v in zip(want.metrics, got.metrics):
+    np.testing.assert_allclose(v, w, rtol=0, atol=1e-12)
+
+
+def test_hsmm_rollout_on_the_planar_robot_follows_a_slow_partner(planar_model):
+  """The phase-driven loop end to end (planar, reference-following partner off: own plan),
+  against the time-driven one on the same frames and partners at tempo 0.7."""
+  from experiments import phase as phase_lib
+  demos, X, model, o, r = planar_model
+  dt = 0.01
+  hs = phase_lib.fit_hsmm(model, X, demos, dt)
+  a, b = jax.vmap(task_frames)(o, r)
+  times = np.arange(0, 401) * dt
+  cost = 0.01 * np.eye(4)
+  cfg = _Cfg()
+  g = jax.vmap(lambda a1, b1: tg.reproduce(model, a1, b1, jnp.asarray(times), jnp.asarray(
+      cost), dt=dt, cov_floor=cfg.control.cov_floor).gains)(a, b)
+  g = g._replace(riccati=None, converged=None)
+  env = planar.make_env(control_dt=dt, dtype=F64)
+  heights = human_lib.reference_height(g.reference, o[:, 0], o[:, 1])
+  hum = jax.tree.map(lambda *x: jnp.stack(x), *[
+      sims.make_human(4.0, dim=2, peak_height=float(hh), dtype=F64) for hh in heights])
+  hum = human_lib.with_tempo(hum, jnp.asarray([0.7, 0.7], F64))
+  tasks = sims.Task(o[:, 0], r[:, 0], o[:, 1], r[:, 1])
+  keys = jax.random.split(jax.random.PRNGKey(2), 2)
+  on = phase_lib.online(cfg, hs, np.asarray(a), np.asarray(b), np.zeros(np.shape(b)), cost,
+                        times, F64)
+  res_t = sims.rollout_batch(env, g, tasks, hum, keys, compiler_options=sims.FAST_COMPILE)
+  res_h = sims_phase.rollout_batch(env, g, tasks, hum, keys, on,
+                                   compiler_options=sims.FAST_COMPILE)
+  assert bool(np.all(res_h.metrics.finite))
+  tau = np.asarray(res_h.online.info.tau)
+  prog = phase_lib.progress_error(times, tau, hum)
+  prog_t = phase_lib.progress_error(times, np.broadcast_to(times, tau.shape), hum)
+  print("phase rms hsmm / time (s):", prog["rms_s"], prog_t["rms_s"],
+        "effort:", res_h.metrics.human_effort, res_t.metrics.human_effort)
+  # the phase follows the partner better than the clock does, and the person works less
+  np.testing.assert_array_less(prog["rms_s"], prog_t["rms_s"])
+  np.testing.assert_array_less(res_h.metrics.human_effort, res_t.metrics.human_effort)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Control:
+  cov_floor: tuple = (4e-6, 1e-2, 0.01)
+  coupling: str = "passive"
+  force_gain_bound: float = 0.9
+  feedforward: bool = True
+  hsmm_beta: float = 0.1
+  hsmm_bandwidth: float = 3.0
+
+
+@dataclasses.dataclass(frozen=True)
+class _Rollout:
+  control_dt: float = 0.01
+  target_shift_time: float = 2.0
+  target_shift_duration: float = 0.5
+  partner_tempo: tuple = (0.7, 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Cfg:
+  control: _Control = _Control()
+  rollout: _Rollout = _Rollout()
