@@ -14,6 +14,7 @@ import scipy.linalg as sl
 from riccati_helpers import rel, spd
 from test_care_path import _scipy, smooth_precisions
 from tpgmm_jax import care_fused as cf, care_path
+from tpgmm_jax import lane_ops as lo
 from tpgmm_jax.system import force_augmented_system
 
 N = 9
@@ -41,17 +42,17 @@ def test_lane_products_inverse_and_determinant_match_numpy():
   x = rng.normal(size=(LANES, N, N))
   y = rng.normal(size=(LANES, N, N))
   s = np.stack([spd(rng, N, 1e4) for _ in range(LANES)])
-  assert rel(_mats(cf._mul(_lanes(x), _lanes(y), N)), x @ y) < 1e-14
+  assert rel(_mats(lo.mul(_lanes(x), _lanes(y), N)), x @ y) < 1e-14
   sym = s @ s  # a symmetric product: the triangle computed once
-  assert rel(_mats(cf._mul(_lanes(s), _lanes(s), N, sym_out=True)), sym) < 1e-14
-  assert rel(_mats(cf._inverse(_lanes(x), N)), np.linalg.inv(x)) < 1e-11
+  assert rel(_mats(lo.mul(_lanes(s), _lanes(s), N, sym_out=True)), sym) < 1e-14
+  assert rel(_mats(lo.inverse(_lanes(x), N)), np.linalg.inv(x)) < 1e-11
   want = np.linalg.slogdet(x)[1]
-  np.testing.assert_allclose(np.asarray(cf._logabsdet(_lanes(x), N)), want, rtol=1e-12)
+  np.testing.assert_allclose(np.asarray(lo.logabsdet(_lanes(x), N)), want, rtol=1e-12)
   # pivoting: a matrix whose leading entry is zero
   p = np.roll(np.eye(N), 1, axis=0)[None] + 1e-3 * x[:1]
   p[0, 0, 0] = 0.0
-  assert rel(_mats(cf._inverse(_lanes(p), N)), np.linalg.inv(p)) < 1e-10
-  pd = np.asarray(cf._positive_definite(_lanes(np.stack([s[0], -s[1], s[2]])), N))
+  assert rel(_mats(lo.inverse(_lanes(p), N)), np.linalg.inv(p)) < 1e-10
+  pd = np.asarray(lo.positive_definite(_lanes(np.stack([s[0], -s[1], s[2]])), N))
   assert pd.tolist() == [True, False, True]
 
 
@@ -62,7 +63,7 @@ def test_lane_constants_skip_zeros():
   rng = np.random.default_rng(1)
   s = np.stack([spd(rng, N, 1e3) for _ in range(LANES)])
   g = b @ np.linalg.solve(r, b.T)
-  assert rel(_mats(cf._mul(list(g_c), _lanes(s), N)), g[None] @ s) < 1e-14
+  assert rel(_mats(lo.mul(list(g_c), _lanes(s), N)), g[None] @ s) < 1e-14
 
 
 def test_lane_smith_solves_lyapunov_and_flags_unstable():

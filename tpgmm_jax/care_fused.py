@@ -34,196 +34,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from tpgmm_jax import _validate, care, care_path
+from tpgmm_jax import lane_ops as lo
 from tpgmm_jax.linalg import sym
 
 BACKENDS = ("auto", "pallas", "xla")
 
 
-# --- Lane algebra: a matrix is a list of n*n entries (lane arrays, or Python floats when the
-# entry is a constant known at trace time).
-
-def _is_const(x):
-  return isinstance(x, float)
-
-
-def _prod(x, y):
-  if _is_const(x):
-    return 0.0 if x == 0.0 else (y if x == 1.0 else (x * y if not _is_const(y) else x * y))
-  if _is_const(y):
-    return 0.0 if y == 0.0 else (x if y == 1.0 else x * y)
-  return x * y
-
-
-def _add(x, y):
-  if _is_const(x) and x == 0.0:
-    return y
-  if _is_const(y) and y == 0.0:
-    return x
-  return x + y
-
-
-def _mul(x, y, n, sym_out=False):
-  """x @ y; with sym_out, only the upper triangle is computed (the product is symmetric)."""
-  out = [0.0] * (n * n)
-  for i in range(n):
-    for j in range(i if sym_out else 0, n):
-      acc = 0.0
-      for k in range(n):
-        acc = _add(acc, _prod(x[i * n + k], y[k * n + j]))
-      out[i * n + j] = acc
-      if sym_out:
-        out[j * n + i] = acc
-  return out
-
-
-def _t(x, n):
-  return [x[j * n + i] for i in range(n) for j in range(n)]
-
-
-def _pairwise(fn, x, y):
-  """fn over entry pairs, computed once per distinct pair (a symmetric matrix holds each
-  off-diagonal entry twice as one object, so its result does too)."""
-  memo = {}
-  out = []
-  for a, b in zip(x, y):
-    key = (id(a), id(b))
-    if key not in memo:
-      memo[key] = fn(a, b)
-    out.append(memo[key])
-  return out
-
-
-def _lin(cx, x, cy, y):
-  return _pairwise(lambda a, b: _add(_prod(cx, a), _prod(cy, b)), x, y)
-
-
-def _pack(x, n):
-  """The upper triangle (n (n + 1) / 2 entries) of a symmetric matrix."""
-  return [x[i * n + j] for i in range(n) for j in range(i, n)]
-
-
-def _unpack(p, n):
-  out = [None] * (n * n)
-  it = iter(p)
-  for i in range(n):
-    for j in range(i, n):
-      out[i * n + j] = out[j * n + i] = next(it)
-  return out
-
-
-def _eye(n, c=1.0):
-  return [c if i == j else 0.0 for i in range(n) for j in range(n)]
-
-
-def _fro(x):
-  acc = 0.0
-  for v in x:
-    acc = _add(acc, _prod(v, v))
-  return jnp.sqrt(acc)
-
-
-def _norm1(x, n):
-  cols = [functools.reduce(_add, [jnp.abs(x[i * n + j]) for i in range(n)], 0.0)
-          for j in range(n)]
-  return functools.reduce(jnp.maximum, cols)
-
-
-def _select(c, a, b):
-  if a is b or (_is_const(a) and _is_const(b) and a == b):
-    return a
-  return jnp.where(c, a, b)
-
-
-def _where(c, x, y):
-  return _pairwise(lambda a, b: _select(c, a, b), x, y)
-
-
-def _symmetrize(x, n):
-  out = list(x)
-  for i in range(n):
-    for j in range(i + 1, n):
-      a, b = x[i * n + j], x[j * n + i]
-      out[i * n + j] = out[j * n + i] = a if a is b else 0.5 * (a + b)
-  return out
-
-
-def _lanes(m):
-  """Constant entries as lane arrays (pivoting acts on lanes)."""
-  like = next(v for v in m if not _is_const(v))
-  return [jnp.full_like(like, v) if _is_const(v) else v for v in m]
-
-
-def _logabsdet(m, n):
-  """log |det m| by Gaussian elimination with partial pivoting (row swaps as selects)."""
-  m = _lanes(m)
-  rows = [list(m[i * n:(i + 1) * n]) for i in range(n)]
-  logdet = 0.0
-  for j in range(n):
-    for i in range(j + 1, n):
-      swap = jnp.abs(rows[i][j]) > jnp.abs(rows[j][j])
-      rows[i], rows[j] = ([_select(swap, a, b) for a, b in zip(rows[j], rows[i])],
-                          [_select(swap, a, b) for a, b in zip(rows[i], rows[j])])
-    piv = rows[j][j]
-    logdet = _add(logdet, jnp.log(jnp.abs(piv)))
-    for i in range(j + 1, n):
-      f = rows[i][j] / piv
-      rows[i] = [rows[i][c] - f * rows[j][c] if c > j else 0.0 for c in range(n)]
-  return logdet
-
-
-def _inverse(m, n):
-  """m^{-1} by Gauss-Jordan elimination with partial pivoting (row swaps as selects)."""
-  m = _lanes(m)
-  one, zero = jnp.ones_like(m[0]), jnp.zeros_like(m[0])
-  rows = [list(m[i * n:(i + 1) * n]) + [one if c == i else zero for c in range(n)]
-          for i in range(n)]
-  for j in range(n):
-    for i in range(j + 1, n):
-      swap = jnp.abs(rows[i][j]) > jnp.abs(rows[j][j])
-      rows[i], rows[j] = ([_select(swap, a, b) for a, b in zip(rows[j], rows[i])],
-                          [_select(swap, a, b) for a, b in zip(rows[i], rows[j])])
-    inv_piv = 1.0 / rows[j][j]
-    rows[j] = [_prod(v, inv_piv) if c > j else (1.0 if c == j else 0.0)
-               for c, v in enumerate(rows[j])]
-    for i in range(n):
-      if i != j:
-        f = rows[i][j]
-        rows[i] = [_add(v, -_prod(f, rows[j][c])) if c > j else (0.0 if c == j else v)
-                   for c, v in enumerate(rows[i])]
-  return [rows[i][n + j] for i in range(n) for j in range(n)]
-
-
-def _positive_definite(s, n):
-  """Cholesky pivots of S all positive and finite (`care_path._positive_definite`)."""
-  low = [[None] * n for _ in range(n)]
-  ok = True
-  for j in range(n):
-    d2 = s[j * n + j] - functools.reduce(_add, [low[j][k] * low[j][k] for k in range(j)], 0.0)
-    ok = ok & (d2 > 0)
-    d = jnp.sqrt(jnp.maximum(d2, 1e-30))
-    low[j][j] = d
-    for i in range(j + 1, n):
-      low[i][j] = (s[i * n + j] - functools.reduce(
-          _add, [low[i][k] * low[j][k] for k in range(j)], 0.0)) / d
-  return ok
-
-
-def _all_finite(x):
-  return functools.reduce(lambda acc, v: acc & jnp.isfinite(v), x[1:], jnp.isfinite(x[0]))
-
-
-# --- One time step for a vector of lanes.
-
-def _any_lane(x):
-  """Any lane of the program's block true (Triton has no boolean reduction)."""
-  return jnp.max(x.astype(jnp.int32)) > 0
-
-
 def _residual(s, q, a, g, n):
   """F(S) = A^T S + S A - S G S + Q and S G S."""
-  sa = _mul(s, a, n)
-  sgs = _mul(_mul(s, g, n), s, n, sym_out=True)
-  f = [_add(_add(_add(sa[j * n + i], sa[i * n + j]), -sgs[i * n + j]), q[i * n + j])
+  sa = lo.mul(s, a, n)
+  sgs = lo.mul(lo.mul(s, g, n), s, n, sym_out=True)
+  f = [lo.add(lo.add(lo.add(sa[j * n + i], sa[i * n + j]), -sgs[i * n + j]), q[i * n + j])
        for i in range(n) for j in range(n)]
   return f, sgs
 
@@ -234,32 +55,32 @@ def _smith(ac, f, n, max_doublings, while_any):
   Iteration 0 forms `X = 2 p N^T F N`, `U = I + 2 p N`; the others double,
   `X <- X + U^T X U`, `U <- U U`: one loop body (one copy of the products in the program).
   """
-  p = jnp.exp(_logabsdet(ac, n) / n)
-  nm = _inverse(_lin(1.0, ac, -1.0, _lin(0.0, ac, p, _eye(n))), n)
+  p = jnp.exp(lo.logabsdet(ac, n) / n)
+  nm = lo.inverse(lo.lin(1.0, ac, -1.0, lo.lin(0.0, ac, p, lo.eye(n))), n)
   tol = float(jnp.finfo(f[0].dtype).eps)
 
   def cond(st):
     k, _, u_ = st
-    return (k <= max_doublings) & ((k == 0) | while_any(_norm1(u_, n) > tol))
+    return (k <= max_doublings) & ((k == 0) | while_any(lo.norm1(u_, n) > tol))
 
   def body(st):
     # Iteration 0's operands are formed inside the loop from N, p and F (already live),
     # so that only N is kept alive beside X and U (registers, in the kernel).
     k, x_, u_ = st
-    x_ = _unpack(x_, n)
+    x_ = lo.unpack(x_, n)
     first = k == 0
-    v = _where(first, nm, u_)
-    w = _where(first, _lin(0.0, f, 2.0 * p, f), x_)
+    v = lo.where(first, nm, u_)
+    w = lo.where(first, lo.lin(0.0, f, 2.0 * p, f), x_)
     zero = jnp.zeros_like(x_[0])
-    x_ = _lin(1.0, _where(first, [zero] * (n * n), x_), 1.0,
-              _mul(_mul(_t(v, n), w, n), v, n, sym_out=True))
-    u0 = _lin(1.0, _eye(n), 2.0, _lin(0.0, nm, p, nm))
-    return k + 1, _pack(x_, n), _where(first, u0, _mul(u_, u_, n))
+    x_ = lo.lin(1.0, lo.where(first, [zero] * (n * n), x_), 1.0,
+              lo.mul(lo.mul(lo.t(v, n), w, n), v, n, sym_out=True))
+    u0 = lo.lin(1.0, lo.eye(n), 2.0, lo.lin(0.0, nm, p, nm))
+    return k + 1, lo.pack(x_, n), lo.where(first, u0, lo.mul(u_, u_, n))
 
-  zero = [jnp.zeros_like(e) for e in _pack(f, n)]
+  zero = [jnp.zeros_like(e) for e in lo.pack(f, n)]
   u_init = [jnp.zeros_like(e) for e in nm]
   _, x, u = jax.lax.while_loop(cond, body, (jnp.int32(0), zero, u_init))
-  return _unpack(x, n), _norm1(u, n) <= float(np.sqrt(tol))
+  return lo.unpack(x, n), lo.norm1(u, n) <= float(np.sqrt(tol))
 
 
 def _step(s1, s2, q, a, g, n, opts, while_any):
@@ -267,12 +88,12 @@ def _step(s1, s2, q, a, g, n, opts, while_any):
   step and this step's S, relative residual, ok flag and Newton updates."""
   max_newton, newton_tol, rtol, max_doublings = opts
   stall_tol = float(np.sqrt(newton_tol))
-  pred = _lin(2.0, s1, -1.0, s2)
+  pred = lo.lin(2.0, s1, -1.0, s2)
   f1, sgs1 = _residual(s1, q, a, g, n)
   fp, sgsp = _residual(pred, q, a, g, n)
-  g1 = _fro(sgs1)
-  use_pred = _fro(fp) < _fro(f1)
-  jump = _fro(_lin(1.0, s1, -1.0, s2)) / _fro(s1)
+  g1 = lo.fro(sgs1)
+  use_pred = lo.fro(fp) < lo.fro(f1)
+  jump = lo.fro(lo.lin(1.0, s1, -1.0, s2)) / lo.fro(s1)
   dt = f1[0].dtype
   inf = jnp.full_like(f1[0], jnp.inf)
   zero_i = jnp.zeros(f1[0].shape, jnp.int32)
@@ -283,11 +104,11 @@ def _step(s1, s2, q, a, g, n, opts, while_any):
 
   def body(st):
     k, s, f, sgs_norm, delta_prev, done, from_pred, nk = st
-    s, f = _unpack(s, n), _unpack(f, n)
-    ac = _lin(1.0, a, -1.0, _mul(g, s, n))
+    s, f = lo.unpack(s, n), lo.unpack(f, n)
+    ac = lo.lin(1.0, a, -1.0, lo.mul(g, s, n))
     e, stable = _smith(ac, f, n, max_doublings, while_any)
-    s_new = _symmetrize(_lin(1.0, s, 1.0, e), n)
-    delta = _fro(e) / _fro(s_new)
+    s_new = lo.symmetrize(lo.lin(1.0, s, 1.0, e), n)
+    delta = lo.fro(e) / lo.fro(s_new)
     f_new, sgs_new = _residual(s_new, q, a, g, n)
     stalled = (delta < stall_tol) & (delta > 0.5 * delta_prev)
     next_update = jnp.where(jnp.isfinite(delta_prev),
@@ -295,28 +116,29 @@ def _step(s1, s2, q, a, g, n, opts, while_any):
     restart = from_pred & (~jnp.isfinite(delta) | (delta > 3 * jump))
     stop = (~(delta > newton_tol) | (next_update < 0.1 * newton_tol) | stalled) & ~restart
     active = ~done  # finished lanes keep their state
-    s_out = _where(active, _where(restart, s1, s_new), s)
-    f_out = _where(active, _where(restart, f1, f_new), f)
-    g_out = jnp.where(active, jnp.where(restart, g1, _fro(sgs_new)), sgs_norm)
-    return (k + 1, _pack(s_out, n), _pack(f_out, n), g_out, jnp.where(active, jnp.where(restart, inf, delta), delta_prev),
+    s_out = lo.where(active, lo.where(restart, s1, s_new), s)
+    f_out = lo.where(active, lo.where(restart, f1, f_new), f)
+    g_out = jnp.where(active, jnp.where(restart, g1, lo.fro(sgs_new)), sgs_norm)
+    return (k + 1, lo.pack(s_out, n), lo.pack(f_out, n), g_out,
+            jnp.where(active, jnp.where(restart, inf, delta), delta_prev),
             done | (active & stop), from_pred & ~(active & restart),
             nk + active.astype(jnp.int32))
 
-  s0 = _where(use_pred, pred, s1)
-  f0 = _where(use_pred, fp, f1)
-  sgs0 = jnp.where(use_pred, _fro(sgsp), g1)
-  st = (jnp.int32(0), _pack(s0, n), _pack(f0, n), sgs0, inf, jnp.zeros(f1[0].shape, bool),
+  s0 = lo.where(use_pred, pred, s1)
+  f0 = lo.where(use_pred, fp, f1)
+  sgs0 = jnp.where(use_pred, lo.fro(sgsp), g1)
+  st = (jnp.int32(0), lo.pack(s0, n), lo.pack(f0, n), sgs0, inf, jnp.zeros(f1[0].shape, bool),
         use_pred, zero_i)
   _, s, f, sgs_norm, _, done, _, nk = jax.lax.while_loop(cond, body, st)
-  s, f = _unpack(s, n), _unpack(f, n)
-  scale = _fro(q) + 2 * _fro(_mul(_t(a, n), s, n)) + sgs_norm
-  res = _fro(f) / jnp.maximum(scale, jnp.finfo(dt).tiny)
-  finite = _all_finite(s)
-  pd = _positive_definite(s, n)
+  s, f = lo.unpack(s, n), lo.unpack(f, n)
+  scale = lo.fro(q) + 2 * lo.fro(lo.mul(lo.t(a, n), s, n)) + sgs_norm
+  res = lo.fro(f) / jnp.maximum(scale, jnp.finfo(dt).tiny)
+  finite = lo.all_finite(s)
+  pd = lo.positive_definite(s, n)
   ok = done & finite & (res < rtol) & pd
   usable = ~ok & finite & pd
-  s1_next = _where(ok | usable, s, s1)
-  s2_next = _where(ok, s1, _where(usable, s, s2))
+  s1_next = lo.where(ok | usable, s, s1)
+  s2_next = lo.where(ok, s1, lo.where(usable, s, s2))
   return s1_next, s2_next, s, res, ok, nk
 
 
@@ -341,11 +163,11 @@ def _run_xla(q_t, s0, a_c, g_c, a, g, n, opts):
 
   def body(t, st):
     s1, s2, s_all, r_all, ok_all, k_all = st
-    q = _unpack([q_t[t, e] for e in range(npk)], n)
-    s1n, s2n, s, res, ok, nk = _step(_unpack(list(s1), n), _unpack(list(s2), n), q, a_l, g_l,
+    q = lo.unpack([q_t[t, e] for e in range(npk)], n)
+    s1n, s2n, s, res, ok, nk = _step(lo.unpack(list(s1), n), lo.unpack(list(s2), n), q, a_l, g_l,
                                      n, opts, jnp.any)
-    return (jnp.stack(_pack(s1n, n)), jnp.stack(_pack(s2n, n)),
-            s_all.at[t].set(jnp.stack(_pack(s, n))), r_all.at[t].set(res),
+    return (jnp.stack(lo.pack(s1n, n)), jnp.stack(lo.pack(s2n, n)),
+            s_all.at[t].set(jnp.stack(lo.pack(s, n))), r_all.at[t].set(res),
             ok_all.at[t].set(ok), k_all.at[t].set(nk))
 
   init = (s0, s0, jnp.zeros_like(q_t).at[0].set(s0), jnp.zeros((t_len, bsz), q_t.dtype),
@@ -370,15 +192,15 @@ def _run_pallas(q_t, s0, a_c, g_c, a, g, n, opts, block, num_warps):
       s_ref[0, e, :] = s_init[e]
 
     def body(t, st):
-      s1, s2 = _unpack(list(st[:npk]), n), _unpack(list(st[npk:]), n)
-      q = _unpack([q_ref[t, e, :] for e in range(npk)], n)
-      s1n, s2n, s, res, ok, nk = _step(s1, s2, q, a_l, g_l, n, opts, _any_lane)
-      for e, v in enumerate(_pack(s, n)):
+      s1, s2 = lo.unpack(list(st[:npk]), n), lo.unpack(list(st[npk:]), n)
+      q = lo.unpack([q_ref[t, e, :] for e in range(npk)], n)
+      s1n, s2n, s, res, ok, nk = _step(s1, s2, q, a_l, g_l, n, opts, lo.any_lane)
+      for e, v in enumerate(lo.pack(s, n)):
         s_ref[t, e, :] = v
       r_ref[t, :] = res
       ok_ref[t, :] = ok.astype(jnp.int32)
       k_ref[t, :] = nk
-      return tuple(_pack(s1n, n)) + tuple(_pack(s2n, n))
+      return tuple(lo.pack(s1n, n)) + tuple(lo.pack(s2n, n))
 
     jax.lax.fori_loop(1, t_len, body, tuple(s_init) + tuple(s_init))
 
@@ -524,8 +346,8 @@ def solve_care_paths(a, b, q, r, *, max_newton: int = 6, newton_tol: float | Non
                 else float(newton_tol))
   rtol = care.default_rtol(a.dtype) if rtol is None else float(rtol)
   chunk = fallback_chunk or max(64, bsz * t_len // 256)
-  static = (constants(a, b, r), max_newton, newton_tol, rtol, max_iter, refine, max_doublings, backend, block,
-            num_warps, int(chunk))
+  static = (constants(a, b, r), max_newton, newton_tol, rtol, max_iter, refine, max_doublings,
+            backend, block, num_warps, int(chunk))
   return _care_paths(a, b, q, r, static)
 
 
