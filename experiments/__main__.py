@@ -27,11 +27,10 @@ import json
 import os
 import re
 import sys
-import threading
 from pathlib import Path
 
 from experiments import config as config_lib
-from experiments import outputs, report, verdict as verdict_lib
+from experiments import report, verdict as verdict_lib
 from experiments.api import PROG, run as run_experiment
 from experiments.config import ConfigError
 
@@ -128,31 +127,17 @@ def show(path: Path) -> str:
 
 
 def _interruptible(fn):
-  """`fn()` in a worker thread; the first Ctrl-C removes the run's staging folder and lock
-  and ends the process (130) at once: XLA, mid-computation, cannot be interrupted, and a
-  normal exit would wait for it."""
-  result = {}
-
-  def work():
-    try:
-      result["value"] = fn()
-    except BaseException as e:  # re-raised in the main thread
-      result["error"] = e
-
-  worker = threading.Thread(target=work, name="tpgmm-run", daemon=True)
-  worker.start()
+  """`fn()`, an `experiments.run` (which runs in a worker thread, so that Ctrl-C comes back
+  here at once with the run's staging folder and lock removed); the first Ctrl-C then ends
+  the process (130) at once: XLA, mid-computation, cannot be interrupted, and a normal exit
+  would wait for it."""
   try:
-    while worker.is_alive():
-      worker.join(0.1)
+    return fn()
   except KeyboardInterrupt:
-    outputs.abandon()
     sys.stderr.write(f"\n{PROG}: interrupted; the output folder is left as it was\n")
     sys.stderr.flush()
     sys.stdout.flush()
     os._exit(130)
-  if "error" in result:
-    raise result.pop("error")
-  return result["value"]
 
 
 def main(argv: list[str] | None = None) -> int:
