@@ -148,6 +148,7 @@ def forward_phase(pm: PhaseModel, fwd: hsmm_lib.ForwardState, u):
   `onset_i + min(d, L_i) dt` over states and segment ages, `L_i = a_i + b_i u` the state's
   expected length (an age beyond it holds the phase at the state's end)."""
   d_max = fwd.log_elapsed.shape[1]
+  u = jnp.zeros((), pm.dt.dtype if hasattr(pm.dt, "dtype") else float) if u is None else u
   logp = hsmm_lib._duration_log_probs(pm.hsmm, d_max, u)
   log_surv = jax.lax.cumlogsumexp(logp, axis=1, reverse=True)
   w = jax.nn.softmax((fwd.log_elapsed + log_surv).reshape(-1)).reshape(logp.shape)
