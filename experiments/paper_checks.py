@@ -18,25 +18,16 @@ Each claim is a ratio whose value above 1 means the claim holds on one reproduct
       when either run moved against its push by more than the resolution (a robot that
       pushes back is not compliant, whatever the ratio).
 
-Planar tasks (d = 2, D = 7): x2 is the vertical, so the claims read with x2 in the place of
-"x2, x3" (Fig. 6) and of x3 (Fig. 7, pushes along x1 and x2); the names stay the paper's.
+Planar tasks (d = 2): x2 is the vertical and takes the place of "x2, x3" and of x3.
 
-Resolution. Every numerator and denominator is floored at a stated resolution before the
-ratio is taken, so a quantity too small to mean anything cannot make a ratio explode:
-  - deviations: `DEVIATION_RESOLUTION` = 0.05 mm (a deviation below counts as 0.05 mm): a
-    robot that cancels a push completely cannot make the ratio explode; both below reads 1
-    (nothing shown either way).
-  - stiffness: `STIFFNESS_RESOLUTION` = 1 s^-2 (K^P is an acceleration per metre on the
-    unit-mass model of Eq. (16): 1 s^-2 turns a 1 cm error into 1 cm/s^2, far below the
-    partner's pushes of ~1 m/s^2 per N).
+Resolution: every numerator and denominator is floored before the ratio is taken
+(`DEVIATION_RESOLUTION` = 0.05 mm, `STIFFNESS_RESOLUTION` = 1 s^-2 on the unit-mass model of
+Eq. (16)), so a quantity too small to mean anything cannot make a ratio explode.
 
-Spread. One reproduction, one seed, says little. `figures_*` measure the ratios on a batch of
-reproductions (new frames, several seeds); `summarize` reports, per claim, the median with a
-bootstrap confidence interval (resampling seeds, then reproductions within a seed: the
-reproductions of one seed share a model), the fraction of reproductions in which the claim
-holds with its Wilson interval, and a verdict: "holds" when the interval of the median lies
-above 1, "fails" when below, "undecided" otherwise ("too few" under `MIN_REPRODUCTIONS`).
-`claims` does it for a run's batch; `describe` states each claim in words.
+Spread: `claims` / `summarize` report, per claim over a batch of reproductions, the median
+with a bootstrap interval (seeds, then reproductions within a seed), the fraction holding
+with its Wilson interval, and a verdict: "holds" when the median's interval lies above 1,
+"fails" below, "undecided" otherwise ("too few" under `MIN_REPRODUCTIONS`).
 """
 
 import math

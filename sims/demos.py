@@ -17,46 +17,17 @@ teacher's plan has five phases, times as fractions of the duration:
   5. retreat (~0.85 -> ~0.98): away from `x^T` along a direction in the TARGET frame, once
      the object is released (the robot lets go, then moves away: the retreat never starts
      before the release, whatever the jitter).
-Phase times are jittered per demonstration; the partner's own plan has its own timing lead
-or lag and height error, which is what the sensed force records. The object is lifted at the
-grasp and set down at the release (`sims.payload`): the arm approaches and retreats
-empty-handed, and while carrying the partner holds their share of the weight. The recorded
-force is the payload-compensated wrist force (`sims.sensing`), the same signal the learned
-controller feeds back: exactly 0 before the grasp and after the release (with
-`noise_std = 0`), the partner's guidance while carrying. So the demonstrations are
-consistent in frame S while approaching, in frame T at release and retreat, and vary in
-height along the carry, as in the paper's Fig. 3. Nothing is tuned to the paper's
-conclusions; the frames come from `sims.sample_tasks`.
+Phase times are jittered per demonstration; the partner's plan has its own timing lag and
+height error, which is what the sensed force records. The object is lifted at the grasp and
+set down at the release (`sims.payload`); the recorded force is the payload-compensated wrist
+force the learned controller feeds back (`sims.sensing`: 0 before the grasp and after the
+release). So the demonstrations agree in frame S while approaching, in frame T at release
+and retreat, and vary in height along the carry (the paper's Fig. 3).
 
-Recorded at `n_samples` instants: `xi = [t, x, xd, f]` (D = 10), x the `ee` position, f the
-payload-compensated wrist force (world frame, `sims.sensing`).
+Recorded at `n_samples` instants: `xi = [t, x, xd, f]` (D = 10), x the `ee` position.
 
-The teacher's sources of variability (`Variability`, physical units; every default is the
-teacher as it was before these keys existed, `None` meaning a value relative to the
-duration or the reach), each from the task as Section VI-A describes it:
-  - approach_timing, s: when the teacher's hand reaches the handle. A person's reach to an
-    object varies in duration by about 10 % (0.2 s of a 2.2 s reach; default 2 % of the
-    duration, half-width). It moves the robot along the approach direction in frame S.
-  - carry_timing, s: when the joint carry starts and ends (default 2 % of the duration).
-  - release_timing, s: when the teacher moves away after the release (default 2 %). It moves
-    the robot along the retreat direction in frame T.
-  - approach_distance, m: half-width of where along the approach direction the reach
-    starts (default 0: the reach starts from one pre-grasp point of frame S).
-  - approach_elevation, retreat_elevation, rad: the approach / retreat direction's angle
-    above the horizontal, in the frame's x1-x3 plane (defaults 45 deg and 63.4 deg: the
-    offsets `(-0.10, 0, 0.10)` and `(-0.06, 0, 0.12)` reach). Not a variability: the
-    geometry along which the timing variabilities above show, so the direction of Fig. 6's
-    anisotropy at the beginning and the end. Section VI-A does not state it.
-  - grasp_offset, m: std per axis of frame S of where the hand takes the handle (the object
-    is placed at x^T with the same offset; default 0).
-  - height, m: range of the carry's peak height, the teacher's height preference (default
-    8 % to 17 % of the reach, uniform).
-  - lateral, m: std of the carry path's sideways (world y) excursion at mid-carry, the
-    teacher's lateral preference (default 0: in the vertical plane of start and target).
-  - partner_lag, s: range of the partner's timing lag behind the teacher (default -1 % to
-    4 % of the duration); partner_height, m: std of the partner's peak-height error
-    (default 1 % of the reach); partner_lateral, m: std of the partner's sideways
-    excursion (default 0).
+The teacher's sources of variability are `Variability`'s fields, each in physical units and
+chosen from the task as Section VI-A describes it (docs/teacher.md: what each is and why).
 """
 
 import functools
@@ -129,7 +100,7 @@ class Demos(NamedTuple):
 
 
 class Variability(NamedTuple):
-  """The teacher's sources of variability (module docstring); None: the default rule.
+  """The teacher's sources of variability (docs/teacher.md); None: the default rule.
 
   Attributes:
     approach_timing, carry_timing, release_timing: s, half-widths (uniform) of the phase
@@ -247,6 +218,16 @@ def _teacher_plan(tp: TeacherParams, t, task: tasks_lib.Task):
   return p, v
 
 
+class TeachCarry(NamedTuple):
+  """The teaching loop's state: MJX data, the wrist force measured at the last step (3,),
+  the partner's grip (handle position, handle - ee offset), and whether it stayed finite."""
+
+  d: object
+  f_meas: jax.Array
+  grip: tuple
+  ok: jax.Array
+
+
 def _demo(env: Env, task, tp: TeacherParams, hp: human_lib.HumanParams, key, k_t, d_t,
           friction, *, n_samples, rec_sub):
   sm = env.sm
@@ -259,7 +240,7 @@ def _demo(env: Env, task, tp: TeacherParams, hp: human_lib.HumanParams, key, k_t
   zeros3 = jnp.zeros(3, dtype)
   d0 = make_data(sm, q0)
 
-  def step(carry, k):
+  def step(carry: TeachCarry, k):
     d, f_meas, grip, ok = carry
     t = k * dt
     st = interaction.sense(env, hp, t, d)
@@ -280,17 +261,16 @@ def _demo(env: Env, task, tp: TeacherParams, hp: human_lib.HumanParams, key, k_t
     d_new = interaction.freeze(ok_new, out.d, d)
     sample = jnp.concatenate([t[None], ee.x, ee.xd, f_meas])
     f_new = jnp.where(ok_new, env.wrist_force(out.reading), f_meas)
-    return physics.like((d_new, f_new, grip, ok_new), carry), (sample, p)
+    return physics.like(TeachCarry(d_new, f_new, grip, ok_new), carry), (sample, p)
 
   def record(carry, i):
     carry, (samples, plans) = jax.lax.scan(step, carry, i * rec_sub + jnp.arange(rec_sub))
     return carry, (samples[0], plans[0])
 
   zeros3 = jnp.zeros(3, dtype)
-  grip0 = (zeros3, zeros3)
-  (_, _, _, ok), (data, plan) = jax.lax.scan(record, (d0, zeros3, grip0, jnp.asarray(True)),
-                                             jnp.arange(n_samples))
-  return data, plan, ok
+  carry0 = TeachCarry(d0, zeros3, (zeros3, zeros3), jnp.asarray(True))
+  last, (data, plan) = jax.lax.scan(record, carry0, jnp.arange(n_samples))
+  return data, plan, last.ok
 
 
 @functools.lru_cache(maxsize=8)
