@@ -217,6 +217,17 @@ def compile_once(program, args):
   return _COMPILED.get((program, sig), lambda: program.lower(*args).compile())
 
 
+def points_per_call(n_points: int, lanes_per_point: int, chunk_size: int,
+                    n_devices: int) -> int:
+  """Grid points per call of the compiled program: as many as fill `chunk_size` lanes per
+  device (0: all of them), at least 1, spread evenly over the calls."""
+  if not chunk_size:
+    return n_points
+  target = max(1, (chunk_size * n_devices) // lanes_per_point)
+  n_calls = -(-n_points // target)
+  return -(-n_points // n_calls)
+
+
 def prepare(ctx: pipeline.Context, demos: data_lib.Demos):
   """Host-side inputs: grid, control times, B randomized frames and noise keys."""
   config = ctx.config
@@ -263,18 +274,30 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
     refs = jax.block_until_ready(refs_of(models, f(origins), f(rotations)))
     humans = partners(ctx, refs, origins, duration)
   setup_s = time.perf_counter() - t_setup
-  args = (models, jnp.asarray(grid.k_index), f(grid.cost), f(origins), f(rotations), humans,
-          keys)
   n_total = len(grid.r) * sw.n_rollouts
   n_pushed = len(grid.r) * len(push.axes) * push.n
-  with progress.stage(f"compile ({n_total} rollouts, {n_pushed} pushed)"):
+  # The points go through one compiled program in chunks of equal size (the last padded
+  # with copies of the last point, dropped after): a progress line with an ETA per chunk,
+  # and Ctrl-C stops between chunks.
+  size = points_per_call(len(grid.r), sw.n_rollouts + len(push.axes) * push.n, sw.chunk_size,
+                         n_devices)
+  n_calls = -(-len(grid.r) // size)
+  index = np.minimum(np.arange(n_calls * size), len(grid.r) - 1)
+  k_index, cost = jnp.asarray(grid.k_index[index]), f(grid.cost[index])
+  shared = (f(origins), f(rotations), humans, keys)
+  args = lambda lo, hi: (models, k_index[lo:hi], cost[lo:hi]) + shared  # noqa: E731
+  with progress.stage(f"compile ({n_total} rollouts, {n_pushed} pushed; {size} points a call)"):
     t0 = time.perf_counter()
-    compiled = compile_once(program, args)
+    compiled = compile_once(program, args(0, size))
     compile_s = time.perf_counter() - t0
-  with progress.stage(f"sweep on {n_devices} device(s)"):
-    t0 = time.perf_counter()
-    out, dev = jax.block_until_ready(compiled(*args))
-    run_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  parts = []
+  for lo, hi in progress.chunks(f"sweep on {n_devices} device(s) (grid points)",
+                                n_calls * size, size):
+    parts.append(jax.device_get(compiled(*args(lo, hi))))
+  run_s = time.perf_counter() - t0
+  out = jax.tree.map(lambda *xs: np.concatenate(xs)[:len(grid.r)], *[p[0] for p in parts])
+  dev = np.concatenate([p[1] for p in parts])[:len(grid.r)]
   cols = per_rollout_columns(out, ev.scoring.duration)
   bic = np.asarray(bic, np.float64)
   rows = table(grid, cols, bic, sw.confidence, sw, np.asarray(dev), push)
