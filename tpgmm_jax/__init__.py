@@ -31,7 +31,7 @@ from tpgmm_jax.reproduction import (
 from tpgmm_jax.lqr import LqrSolution, riccati_ode, tracking_recursion
 from tpgmm_jax.system import discretize, force_augmented_system
 
-# --- phase (issue 22): the task-parameterized HSMM and state-driven GMR ---
+# --- phase: the task-parameterized HSMM and state-driven GMR ---
 from tpgmm_jax.hsmm import (
     FilterResult, ForwardState, TPHSMM, duration_log_probs, forward_filter, forward_step,
     init_forward, observation_loglik, state_gmr)

@@ -184,7 +184,7 @@ def infinite_horizon_gains(a, b, q, r, c, *, care_solver: str = "auto", max_iter
                      f"{np.shape(r)}; use 'per_step'")
   # "auto": the path on the CPU (1.4-3.1x faster per rollout there), the per-step solves on
   # an accelerator, where the path's sequential small-matrix steps ran 0.2-0.8x their speed
-  # (H100, B = 1,024-32,768 trajectories; benchmarks/RESULTS.md, issue 24).
+  # (H100, B = 1,024-32,768 trajectories; benchmarks/RESULTS.md, "Library speed").
   use_path = one_r and (care_solver == "path" or (
       care_solver == "auto" and jax.default_backend() == "cpu"))
   rs = jnp.broadcast_to(r, q.shape[:1] + np.shape(r)[-2:])
