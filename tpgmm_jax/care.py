@@ -1,8 +1,7 @@
 """The continuous algebraic Riccati equation (CARE) of Eq. (21), in pure JAX.
 
-Solves `A^T S + S A - S G S + Q = 0`, `G = B R^{-1} B^T`, for the stabilizing S (the one that
-makes `A - G S` Hurwitz), from matrix products, LU and QR solves only, so that it runs batched
-on a GPU and differentiates by the implicit function theorem.
+Solves `A^T S + S A - S G S + Q = 0`, `G = B R^{-1} B^T`, for the stabilizing S (`A - G S`
+Hurwitz), from products, LU and QR solves only: batched on a GPU, implicit gradients.
 
 Method (why this one):
   1. Matrix sign function of the Hamiltonian `H = [[A, -G], [-Q, -A^T]]` by Newton's
@@ -16,19 +15,12 @@ Method (why this one):
      each solves the Lyapunov equation `A_c^T E + E A_c = -F(S)`, `A_c = A - G S`, by the sign
      function of `A_c` (Roberts 1971), which converges to `-I` exactly when `A_c` is Hurwitz:
      the stabilizing-solution check comes for free.
-  Eigenvector methods (Schur / Laub) are avoided: JAX has no gradients for non-symmetric
-  eigenvectors and the GPU `eig` is inaccurate in float32 (shared/STACK.md). Doubling on the
-  Cayley transform would need a step-size choice; the sign function needs none.
+  No eigenvectors (Schur / Laub): JAX has no gradients for non-symmetric eigenvectors and
+  the GPU `eig` is inaccurate in float32. Every matmul uses `Precision.HIGHEST`; iteration
+  counts are static budgets (a vmapped batch runs until its slowest element converged).
 
-  Every matmul uses `Precision.HIGHEST` (the GPU's default TF32 costs three digits).
-  The iteration counts are static budgets (`lax.while_loop` with a cap), so a vmapped batch
-  runs until its slowest element has converged or the budget is spent.
-
-Accuracy (measured on CPU, tests/test_care.py and benchmarks/bench_care.py): float64 agrees
-with scipy's `solve_continuous_are` to ~3e-12 relative (Frobenius) on random stabilizable
-systems and to ~2e-13 on Eq. (16) with `Q = Sigma^{-1}`, cond(Sigma) up to 1e8, R = 0.01 I
-(relative residual ~1e-16). float32: ~3e-6 relative at cond(Q) <= 1e4, 3e-5 to 2e-4 at
-cond(Q) = 1e8 (relative residual ~1e-7 throughout); the tests assert 2e-5 and 1e-3.
+Accuracy against scipy's `solve_continuous_are`: tests/test_care.py (float64 to ~1e-11,
+float32 to 2e-5 at cond(Q) <= 1e4 and 1e-3 at 1e8); figures in benchmarks/RESULTS.md.
 
 Gradients: `jax.custom_vjp`. At the solution, `dS` solves `A_c^T dS + dS A_c = -dF_theta`, so
 the cotangent of the inputs is the vjp of `F(S, theta)` with respect to theta at the adjoint

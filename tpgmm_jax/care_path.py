@@ -1,9 +1,8 @@
 """Eq. (21) along a trajectory: one CARE per control step, each warm-started from the last.
 
-The paper's infinite-horizon controller solves `A^T S_t + S_t A - S_t G S_t + Q_t = 0`,
-`G = B R^{-1} B^T`, independently at every step t (`care.solve_care_result`, about 19 sign
-steps of an 18 x 18 Hamiltonian and a 9 x 9 Lyapunov matrix each). Along a GMR trajectory Q_t
-varies smoothly, so S_{t-1} is close to S_t, and Newton's method on Eq. (21) (Kleinman 1968)
+The paper solves `A^T S_t + S_t A - S_t G S_t + Q_t = 0`, `G = B R^{-1} B^T`, at every step
+(`care.solve_care_result`). Along a GMR trajectory Q_t varies smoothly, so S_{t-1} is close
+to S_t, and Newton's method on Eq. (21) (Kleinman 1968)
 
   `(A - G S_k)^T E + E (A - G S_k) = -F_t(S_k)`,  `S_{k+1} = S_k + E`,
   `F_t(S) = A^T S + S A - S G S + Q_t`,
@@ -14,34 +13,18 @@ stabilizing, and from a stabilizing start Kleinman's iteration converges to the 
 solution monotonically (after its first step), however far Q_t is from Q_{t-1}. This module
 runs that as one `lax.scan` forward in t; the first step is a full `care` solve.
 
-Start of each step: the linear extrapolation `2 S_{t-1} - S_{t-2}` where its residual of
-Eq. (21) is the smaller, else S_{t-1}; Newton restarts once from S_{t-1} if the
-extrapolation's first update diverges or exceeds 3x the extrapolation step (a start that is
-not stabilizing, or barely: Kleinman's iteration then only halves the error per update).
-Stopping: a step stops once the update is small, `|E|_F / |S|_F <= newton_tol`
-(default 1e-11 in float64, 1e-5 in float32: the error left after it is about its square times
-the problem's conditioning), or once the next update, predicted from the quadratic rate of
-the last two (`delta_k^3 / delta_{k-1}^2`), is below newton_tol / 10 (this saves the update
-that would only confirm convergence), or once rounding stalls the decrease (an update below
-sqrt(newton_tol) no smaller than half the previous one); at most `max_newton` updates (a
-GMR trajectory at T = 200 over 10 s needs 2-5; unrelated consecutive Q need 10-16,
-Kleinman's iteration being slow far from the solution).
+Start of each step: `2 S_{t-1} - S_{t-2}` where its residual is the smaller, else S_{t-1};
+one restart from S_{t-1} if the extrapolation's first update diverges. Stopping: the update
+below `newton_tol` relative (1e-11 float64, 1e-5 float32), or the next one predicted below
+it from the quadratic rate, or rounding stalling the decrease; at most `max_newton` updates.
 
-The Lyapunov equation of each Newton step is solved by Smith's doubling
-(`solve_lyapunov_smith`): one 9 x 9 inverse and ~12 x 3 products, a quarter of the sign
-iteration's cost on the CPU.
+Each Newton step's Lyapunov equation: Smith's doubling (`solve_lyapunov_smith`).
 
-Checks (`converged`): Newton stopped by its tolerance (not by the cap), S_t finite, the
-relative residual below `rtol` and S_t positive
-definite (by a Cholesky factor of S scaled to a unit diagonal). With Q_t positive definite
-(`impedance_gains` always has one, `Q = Sigmahat^{-1}`), a positive definite S with
-`F(S) = 0` makes `A - G S` Hurwitz (Lyapunov: `(A - G S)^T S + S (A - G S) = -(Q + S G S)`),
-so that is the stabilizing-solution check. A failed step does not spread: the next step
-starts from the last step that passed, or from the failed step's iterate where Newton only
-ran out of updates and that iterate is finite and positive definite (closer to the next
-solution than the last step that passed). Fallback: after the scan, every step t >= 1 that
-failed is solved again from scratch by the per-step solver (`care.solve_care_result`'s
-sign iteration); `fallback[t]` says which, and `converged[t]` is then that solve's flag.
+Checks (`converged`): Newton stopped by its tolerance, S_t finite, the relative residual
+below `rtol`, S_t positive definite (with Q_t > 0 that makes `A - G S` Hurwitz: the
+stabilizing-solution check). A failed step does not spread (the next starts from the last
+good one), and after the scan every failed step is solved again from scratch by
+`care.solve_care_result` (`fallback[t]` says which; `converged[t]` is then that solve's).
 
 Gradients: `jax.custom_vjp`, per step by the implicit function theorem as in `care` (the
 warm start changes how S_t is found, not what it is): `Lambda_t` solves
