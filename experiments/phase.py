@@ -1,4 +1,4 @@
-"""Phase-driven reproduction in the experiments (issue 22): `control.phase`, the partner's
+"""Phase-driven reproduction in the experiments: `control.phase`, the partner's
 tempo and pauses (`rollout.partner_tempo`, `rollout.partner_pause`) and a target that moves
 during the carry (`rollout.target_shift`, `target_shift_time`, `target_shift_duration`).
 

@@ -1,4 +1,4 @@
-"""The phase-driven controller in the closed loop (issue 22): `tpgmm_jax.online.phase_step`
+"""The phase-driven controller in the closed loop: `tpgmm_jax.online.phase_step`
 as the loop's online controller, and batches of such rollouts.
 
 `Online` is a pytree (the `PhaseModel`'s arrays are leaves; d_max, the observed dims and the

@@ -170,6 +170,7 @@ def test_online_loop_replaying_the_gains_is_the_time_driven_loop(planar_model):
     np.testing.assert_allclose(v, w, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow  # 76 s on the loaded 2-core VM; `python -m pytest -m slow` runs it
 def test_hsmm_rollout_on_the_planar_robot_follows_a_slow_partner(planar_model):
   """The phase-driven loop end to end (planar, reference-following partner off: own plan),
   against the time-driven one on the same frames and partners at tempo 0.7."""

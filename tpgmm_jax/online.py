@@ -1,4 +1,4 @@
-"""Online reproduction (issue 22): the reference and the gains of one control step from the
+"""Online reproduction: the reference and the gains of one control step from the
 frames as they are at that step and, in the phase-driven mode, from the HSMM forward variable.
 
 Per control step t (`phase_step`, one pure function of one instance; scan it, vmap it):
