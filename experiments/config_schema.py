@@ -283,6 +283,9 @@ class TuneConfig:
                               choices=("log_diag", "cholesky", "time_basis"))
   n_basis: int = opt(4, "time_basis: J, basis functions of time per diagonal entry (1: "
                      "constant R)", lo=1)
+  init: str = opt("config", "where tuning starts: config (control.r, ratio, shape) | "
+                  "grid_best (the constant grid's best point on the training frames: a grid "
+                  "search, then the gradient from there)", choices=("config", "grid_best"))
   n_train_frames: int = opt(64, "training start/target frame pairs", lo=1)
   n_heldout_frames: int = opt(256, "held-out frame pairs (reported against r = 0.01 I)", lo=1)
   checkpoint: bool = opt(True, "jax.checkpoint the rollout (memory for recompute)")

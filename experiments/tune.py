@@ -309,14 +309,29 @@ def optimize(tuner: Tuner, cur: Step, model, train: Batch, steps: int, *, guard,
 
 
 def candidates(config, tuner: Tuner, theta0, theta, dtype) -> dict:
-  """name -> R evaluated on the training and held-out frames: the tuned and initial R, the
-  paper's 0.01 I and the constant grid (`grid_r=<r>,ratio=<ratio>`)."""
+  """name -> R evaluated on the training and held-out frames: the tuned and initial R (none
+  when theta is None), the paper's 0.01 I and the constant grid (`grid_r=<r>,ratio=<q>`)."""
   tu = config.tune
-  out = {"tuned": tuner.cost(theta), "initial": tuner.cost(theta0),
-         "paper": PAPER_R * jnp.eye(6, dtype=dtype)}
+  out = {} if theta is None else {"tuned": tuner.cost(theta), "initial": tuner.cost(theta0)}
+  out["paper"] = PAPER_R * jnp.eye(6, dtype=dtype)
   for r, q in itertools.product(tu.grid_r, tu.grid_ratios):
     out[f"grid_r={r:g},ratio={q:g}"] = jnp.asarray(tg.r_blockdiag(r, q, (1.0,) * 3), dtype)
   return out
+
+
+def grid_start(config, st: Setup, dtype) -> jax.Array:
+  """The parameters of the constant grid's best R on the training frames (`tune.init =
+  "grid_best"`: a grid search, then the gradient from its best point)."""
+  tu = config.tune
+  grid = {k: v for k, v in candidates(config, st.tuner, None, None, dtype).items()
+          if k.startswith("grid_")}
+  if not grid:
+    raise ValueError("tune.init: 'grid_best' needs a constant grid (tune.grid_r)")
+  value = {k: float(np.mean(np.asarray(st.tuner.evaluate(r, st.model, st.train)["objective"])))
+           for k, r in grid.items()}
+  best = min(value, key=value.get)
+  return params_from_diagonal(np.diag(np.asarray(grid[best], np.float64)), tu.parameterization,
+                              dtype, tu.n_basis)
 
 
 def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
@@ -326,8 +341,12 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   st = setup(ctx, progress)
   scoring = st.evaluator.scoring
   _, theta0 = initial_params(config)
-  theta0 = jax.device_put(theta0, st.tuner.params_sharding)  # (the optimizer state's too)
   with watchdog.Watchdog(tu.step_timeout, "tune") as guard:
+    if tu.init == "grid_best":
+      with progress.stage("start: the constant grid's best point on the training frames"):
+        theta0 = grid_start(config, st, dtype)
+        guard.kick()
+    theta0 = jax.device_put(theta0, st.tuner.params_sharding)  # (the optimizer state's too)
     with progress.stage("gradient at the initial R (compile and run)"):
       t0 = time.perf_counter()
       first = evaluate_at(st.tuner, theta0, st.tuner.optimizer.init(theta0), st.model,

@@ -269,3 +269,15 @@ def test_a_tiny_wam_tuning_run_lowers_the_objective_and_reports_it():
     assert ev["n_rollouts"] == 1 and math.isfinite(ev["objective"])
   assert set(m["train_terms_before"]) == {"placement", "tracking", "partner_force",
                                           "robot_command"}
+
+
+def test_candidates_are_the_paper_r_and_the_constant_grid():
+  from experiments import config as config_lib, tune
+  config = config_lib.load("tune", WAM_TINY + ("tune.grid_r=[0.01, 0.03]",
+                                                "tune.grid_ratios=[0.01, 0.1]"))[0]
+  cands = tune.candidates(config, None, None, None, jnp.float64)
+  assert list(cands) == ["paper", "grid_r=0.01,ratio=0.01", "grid_r=0.01,ratio=0.1",
+                         "grid_r=0.03,ratio=0.01", "grid_r=0.03,ratio=0.1"]
+  np.testing.assert_allclose(np.diag(cands["grid_r=0.03,ratio=0.1"]),
+                             [0.03] * 3 + [0.003] * 3, rtol=1e-12)
+  np.testing.assert_allclose(cands["paper"], 0.01 * np.eye(6))
