@@ -337,23 +337,27 @@ def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
       ref_src = reference if feedforward else jnp.zeros_like(reference)
       sol = finite_horizon_gains(a, b, q, rs, ref_src, c, dt, max_iter=max_iter)
 
-  k_full, ff = sol.gain, sol.feedforward
-  force_gain = k_full[:, :d, 2 * d:]
+  g = split_gains(reference, sol.gain, sol.feedforward, sol.riccati, sol.converged)
   if coupling == "passive":
-    force_gain = bound_force_gain(force_gain, jnp.asarray(force_gain_bound, dtype))
+    g = g._replace(force_gain=bound_force_gain(g.force_gain, jnp.asarray(force_gain_bound,
+                                                                         dtype)))
   # A non-finite gain is a failed step, whatever the solver said (a NaN never goes unflagged).
-  finite = (jnp.all(jnp.isfinite(k_full), axis=(-1, -2)) & jnp.all(jnp.isfinite(ff), axis=-1)
-            & jnp.all(jnp.isfinite(force_gain), axis=(-1, -2)))
+  finite = (jnp.all(jnp.isfinite(sol.gain), axis=(-1, -2))
+            & jnp.all(jnp.isfinite(sol.feedforward), axis=-1)
+            & jnp.all(jnp.isfinite(g.force_gain), axis=(-1, -2)))
+  return g._replace(converged=g.converged & finite)
+
+
+def split_gains(reference, gain, feedforward, riccati, converged) -> ImpedanceGains:
+  """Eqs. (19)-(20): the full gain `K_t = R_t^{-1} B^T S_t` (T, 2d, 3d) and feedforward
+  (T, 2d) split into the robot's rows, `[K^P, K^V, K^F]` and `u_ff` of Eq. (5) (first d),
+  and the simulated human's (last d rows, Eq. (19)'s second block)."""
+  d = gain.shape[-2] // 2
   return ImpedanceGains(
-      reference=reference,
-      stiffness=k_full[:, :d, :d],
-      damping=k_full[:, :d, d:2 * d],
-      force_gain=force_gain,
-      feedforward=ff[:, :d],
-      human_gain=k_full[:, d:, :],
-      human_feedforward=ff[:, d:],
-      riccati=sol.riccati,
-      converged=sol.converged & finite)
+      reference=reference, stiffness=gain[:, :d, :d], damping=gain[:, :d, d:2 * d],
+      force_gain=gain[:, :d, 2 * d:], feedforward=feedforward[:, :d],
+      human_gain=gain[:, d:, :], human_feedforward=feedforward[:, d:], riccati=riccati,
+      converged=converged)
 
 
 def _check_psd(name, x):

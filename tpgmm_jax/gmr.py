@@ -84,12 +84,18 @@ def gmr(gmm: GMM, x_in: jax.Array, in_dims: Sequence[int],
   return _gmr(gmm, x_in, in_dims, out_dims)
 
 
+def responsibilities(weights, input_log_densities):
+  """Eq. (13): `gamma_i = pi_i N(x | mu_i^I, Sigma_i^I) / sum_k pi_k N(x | mu_k^I, Sigma_k^I)`
+  from the weights (K,) and the components' input log-densities (K,), in the log domain."""
+  return jax.nn.softmax(log_weights(weights) + input_log_densities)
+
+
 def _gmr(gmm, x_in, in_dims, out_dims):
   dtype = gmm.means.dtype
   x_in = jnp.asarray(x_in, dtype)
   conditional = lambda mean, cov: _conditional(mean, cov, x_in, in_dims, out_dims)
   mus, sigmas, logp = jax.vmap(conditional)(gmm.means, gmm.covs)
-  gamma = jax.nn.softmax(log_weights(gmm.weights) + logp)  # Eq. (13)
+  gamma = responsibilities(gmm.weights, logp)  # Eq. (13)
   mean = jnp.matmul(gamma, mus, precision=HIGHEST)  # Eq. (14)
   second = jnp.einsum("k,kij->ij", gamma, sigmas + mus[:, :, None] * mus[:, None, :],
                       precision=HIGHEST)
