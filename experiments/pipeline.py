@@ -24,6 +24,7 @@ times, ctx.env)`).
 
 import dataclasses
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -203,24 +204,30 @@ def frames_data(config: Config, demos: data_lib.Demos) -> jax.Array:
   return tg.to_frames(*(jnp.asarray(a, dtype) for a in (demos.data, demos.A, demos.b)))
 
 
-def learn(config: Config, demos: data_lib.Demos, key: jax.Array):
-  """TP-GMM from the demonstrations, or the one saved at `model.path` (no EM then).
+class Learned(NamedTuple):
+  """What learning gives: X (N, T, P, D) the demonstrations in the frames, the TP-GMM, its
+  EM fit (`tg.FitInfo`) and its BIC ()."""
 
-  Returns:
-    (X (N, T, P, D), model, info (`tg.FitInfo`), bic ()).
-  """
+  X: jax.Array
+  model: tg.TPGMM
+  info: tg.FitInfo
+  bic: jax.Array
+
+
+def learn(config: Config, demos: data_lib.Demos, key: jax.Array) -> Learned:
+  """TP-GMM from the demonstrations, or the one saved at `model.path` (no EM then)."""
   X = frames_data(config, demos)
   if config.model.path:
     from experiments import saved
     s = saved.load(config.model.path)
     dtype = jnp.dtype(config.experiment.dtype)
-    return X, jax.tree.map(lambda a: jnp.asarray(a, dtype), s.model), s.info, s.bic
+    return Learned(X, jax.tree.map(lambda a: jnp.asarray(a, dtype), s.model), s.info, s.bic)
   k = config.model.n_components
   check_components(k, demos)
   learn_fn = _jit(_learn, config, ("n_components", "max_iter", "init"))
   model, info, bic = learn_fn(key, X, config.model.reg, config.model.tol, n_components=k,
                               max_iter=config.model.max_iter, init=config.model.init)
-  return X, model, info, bic
+  return Learned(X, model, info, bic)
 
 
 def _jit(fn, config: Config, static_argnames=()):

@@ -213,7 +213,7 @@ def setup(ctx: pipeline.Context, progress) -> Setup:
     demos = pipeline.demonstrations(ctx)
   with progress.stage("model (loaded)" if config.model.path else "learning (EM)"):
     learned = pipeline.learn(config, demos, ctx.keys["init"])
-    model, info = learned[1], learned[2]
+    model, info = learned.model, learned.info
     jax.block_until_ready(model)
   times = pipeline.control_times(demos, ro.control_dt)
   n = tu.n_train_frames + tu.n_heldout_frames
