@@ -223,6 +223,12 @@ def _care_bwd(max_iter, refine, rtol, res, cot):
 _care.defvjp(_care_fwd, _care_bwd)
 
 
+def check_budget(name: str, value, minimum: int = 1) -> None:
+  """A solver's iteration budget: an int >= `minimum`, or a ValueError naming it."""
+  if not isinstance(value, int) or value < minimum:
+    raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
+
+
 def check_riccati_inputs(a, b, q, r):
   """Validates `(A, B, Q, R)` before tracing; returns them as arrays of one float dtype.
 
@@ -278,10 +284,8 @@ def solve_care_result(a, b, q, r, *, max_iter: int = 40, refine: int = 1,
       non-SPD R.
   """
   a, b, q, r = check_riccati_inputs(a, b, q, r)
-  if not isinstance(max_iter, int) or max_iter < 1:
-    raise ValueError(f"max_iter: expected a positive int, got {max_iter!r}")
-  if not isinstance(refine, int) or refine < 0:
-    raise ValueError(f"refine: expected a non-negative int, got {refine!r}")
+  check_budget("max_iter", max_iter)
+  check_budget("refine", refine, 0)
   rtol = default_rtol(a.dtype) if rtol is None else float(rtol)
   return _care(a, b, q, r, max_iter, refine, rtol)
 

@@ -31,7 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tpgmm_jax.care import CareResult, check_riccati_inputs, default_rtol, warn_if_failed
+from tpgmm_jax.care import (
+    CareResult, check_budget, check_riccati_inputs, default_rtol, warn_if_failed)
 from tpgmm_jax.linalg import mm, spd_solve, sym
 
 DareResult = CareResult  # the same fields (S, residual, converged, iterations, fallback)
@@ -160,8 +161,7 @@ def solve_dare_result(a, b, q, r, *, max_iter: int = 60, rtol: float | None = No
       non-SPD R.
   """
   a, b, q, r = check_riccati_inputs(a, b, q, r)
-  if not isinstance(max_iter, int) or max_iter < 1:
-    raise ValueError(f"max_iter: expected a positive int, got {max_iter!r}")
+  check_budget("max_iter", max_iter)
   rtol = default_rtol(a.dtype) if rtol is None else float(rtol)
   return _dare(a, b, q, r, max_iter, rtol)
 
