@@ -13,20 +13,5 @@ Importing `experiments` imports neither jax nor the simulation; `experiments.run
 `tpgmm_jax.runtime.setup()` first, and judges its metrics (`experiments.verdict`).
 """
 
-import functools
-
 from experiments.api import run  # noqa: F401
-
-# XLA CPU/GPU options that trade run time for compile time: for tiny runs (quickstart, tests)
-# where compiling dominates. `experiment.fast_compile` in a config turns them on.
-FAST_COMPILE_OPTIONS = (("xla_backend_optimization_level", 0),
-                        ("xla_llvm_disable_expensive_passes", True))
-
-
-@functools.lru_cache(maxsize=64)
-def jit(fn, *, fast_compile: bool = False, static_argnames: tuple[str, ...] = ()):
-  """`jax.jit(fn)`, with the fast-compile XLA options when asked; cached per arguments (the
-  64 most recent: a long-lived process does not keep every program it ever compiled)."""
-  import jax
-  options = dict(FAST_COMPILE_OPTIONS) if fast_compile else None
-  return jax.jit(fn, static_argnames=static_argnames, compiler_options=options)
+from experiments.compiling import FAST_COMPILE_OPTIONS, jit  # noqa: F401  (the old names)

@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 from experiments import config as config_lib
-from experiments import estimate, outputs, plausibility, report, verdict
+from experiments import compiling, estimate, outputs, plausibility, report, verdict
 from experiments.config import Config, ConfigError
 from experiments.progress import Progress
 
@@ -58,12 +58,11 @@ def _fast_compile_flags(config: Config):
   """XLA's fast-compile flags in `XLA_FLAGS` for the run, when no jax backend has started
   (XLA reads them when it starts; a fresh process): every compile gets them. `XLA_FLAGS` is
   restored afterwards. experiments' own jitted functions get them as compiler options
-  either way (`experiments.jit`)."""
+  either way (`experiments.compiling`)."""
   from jax._src import xla_bridge
   before = os.environ.get("XLA_FLAGS")
   if config.experiment.fast_compile and not xla_bridge.backends_are_initialized():
-    import experiments
-    extra = " ".join(f"--{k}={str(v).lower()}" for k, v in experiments.FAST_COMPILE_OPTIONS)
+    extra = compiling.xla_flags()
     if extra not in (before or ""):
       os.environ["XLA_FLAGS"] = f"{before or ''} {extra}".strip()
   try:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import plausibility
+from experiments import compiling, plausibility
 from experiments.config import Config, ConfigError
 from sims import demos as sims_demos, robots
 
@@ -89,13 +89,11 @@ def from_sim(config: Config, key, env) -> Demos:
   Demonstrations that went unstable in the simulation are dropped (counted in
   `Demos.n_dropped`); none left is an error.
   """
-  import experiments
-
   if not robots.of(env).TEACHER:
     raise ConfigError(f"demos.source: the simulated teacher drives the arms; robot "
                       f"{config.rollout.robot!r} takes recorded demonstrations (demos.source = npz)")
   c = config.demos
-  options = dict(experiments.FAST_COMPILE_OPTIONS) if config.experiment.fast_compile else None
+  options = compiling.compiler_options(config.experiment.fast_compile)
   try:
     # The teacher's sources of variability (`sims.demos.Variability`), from the [demos] keys
     # of the same names where the config has them.

@@ -35,7 +35,7 @@ import tpgmm_jax as tg
 from sims import robots
 from tpgmm_jax.frames import task_frames
 from experiments import data as data_lib
-from experiments import objective
+from experiments import compiling, objective
 from experiments.config import KINDS, Config, ConfigError
 from experiments.frames import check_reach, frame_poses, new_frames, tasks  # noqa: F401
 
@@ -132,12 +132,6 @@ def resolve(config: Config) -> Context:
   return Context(config=config, env=make_env(config), keys=keys(config.experiment.seed))
 
 
-def compiler_options(fast_compile: bool):
-  """XLA options of `experiment.fast_compile` (cheap optimization: tiny runs, tests)."""
-  import experiments
-  return dict(experiments.FAST_COMPILE_OPTIONS) if fast_compile else None
-
-
 # ----------------------------------------------------------------------------------------------
 # Checks (ConfigError, before anything is traced).
 
@@ -231,8 +225,7 @@ def learn(config: Config, demos: data_lib.Demos, key: jax.Array) -> Learned:
 
 
 def _jit(fn, config: Config, static_argnames=()):
-  import experiments
-  return experiments.jit(fn, fast_compile=config.experiment.fast_compile,
+  return compiling.jit(fn, fast_compile=config.experiment.fast_compile,
                          static_argnames=tuple(static_argnames))
 
 

@@ -20,7 +20,7 @@ import numpy as np
 
 import sims
 from sims import lanes, robots
-from experiments import pipeline
+from experiments import compiling, pipeline
 from experiments.config import Config, ConfigError
 
 
@@ -106,7 +106,6 @@ def run(config: Config, env, origins, rotations, times, gains, key) -> SimResult
   """Rollouts on `env` for frames (1 + B, P, d) / (1 + B, P, d, d) (index 0: nominal; frames
   0 and 1 the start and target) and gains with the same leading axis; see the module
   docstring."""
-  import experiments
   n_new = len(origins) - 1
   duration = float(times[-1])
   heights = sims.human.reference_height(np.asarray(gains.reference), origins[:, 0],
@@ -124,7 +123,7 @@ def run(config: Config, env, origins, rotations, times, gains, key) -> SimResult
   g = jax.tree.map(lambda a: a[lane], gains)._replace(riccati=None, converged=None)
   keys = jax.random.split(jax.random.fold_in(key, 1), n_base)
   keys = jnp.concatenate([keys] + [keys[:n_push]] * len(axes))
-  options = dict(experiments.FAST_COMPILE_OPTIONS) if config.experiment.fast_compile else None
+  options = compiling.compiler_options(config.experiment.fast_compile)
   try:  # the frames were checked (pipeline.check_reach); this is any other input problem
     res = sims.rollout_batch(env, g, task, human, keys, compiler_options=options,
                              finite_gains=False)

@@ -40,7 +40,7 @@ import numpy as np
 
 import tpgmm_jax as tg
 from experiments import data as data_lib
-from experiments import evaluation, memo, objective, pipeline, sharding, stats
+from experiments import compiling, evaluation, memo, objective, pipeline, sharding, stats
 from experiments.config import Config
 from experiments.pipeline import Evaluator
 from experiments.sweep_table import (  # noqa: F401  (the table's names, as the sweep's)
@@ -154,7 +154,7 @@ def make_program(ev: Evaluator, push: Push, *, n_devices: int, chunk_size: int |
   batched = sharding.shard_vmap(element, mesh, (0, 0, 0) + (None,) * 7,
                                 chunk_size=chunk_size)
 
-  @functools.partial(jax.jit, compiler_options=pipeline.compiler_options(fast_compile))
+  @functools.partial(jax.jit, compiler_options=compiling.compiler_options(fast_compile))
   def program(models, k_index, cost, origins, rotations, humans, keys):
     TRACES["program"] += 1
     n_grid, n_roll, n_axes = cost.shape[0], origins.shape[0], len(push.axes)
@@ -191,7 +191,7 @@ def programs_for(config: Config, ev: Evaluator, push: Push, n_devices: int):
   per (config, control times, devices) in a bounded memo (`experiments.memo`)."""
   def make():
     sw, md = config.sweep, config.model
-    options = pipeline.compiler_options(config.experiment.fast_compile)
+    options = compiling.compiler_options(config.experiment.fast_compile)
     fit = jax.jit(functools.partial(fit_all, k_max=int(max(sw.n_components)),
                                     max_iter=md.max_iter, init=md.init),
                   compiler_options=options)

@@ -43,7 +43,7 @@ import optax
 
 import sims
 import tpgmm_jax as tg
-from experiments import evaluation, memo, objective, pipeline, sharding, watchdog
+from experiments import compiling, evaluation, memo, objective, pipeline, sharding, watchdog
 from experiments.tune_report import (  # noqa: F401  (paired_improvement: the tests')
     batch_report, markdown, paired_improvement, summary, term_gradients)
 
@@ -144,7 +144,7 @@ def make_tuner(ev: pipeline.Evaluator, *, parameterization: str, optimizer: str,
     m = figures(cost(theta), model, batch)
     return objective.batch_value(m, ev.scoring, weights), m
 
-  jit = functools.partial(jax.jit, compiler_options=pipeline.compiler_options(fast_compile))
+  jit = functools.partial(jax.jit, compiler_options=compiling.compiler_options(fast_compile))
   grad_fn = jit(jax.value_and_grad(loss, has_aux=True))
 
   def value_and_grad(theta, model, batch, weights=None):
