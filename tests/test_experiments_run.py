@@ -240,8 +240,8 @@ def test_model_path_skips_learning_resolves_once_and_cleans_a_reused_out(
   the env and the keys are built once; a reused --out loses the stale files of this tool
   (not the user's); an unreachable --connect viewer is a warning and the run completes."""
   import socket
-  import sims
   from experiments import pipeline
+  from sims import robots
   first = json.loads((quickstart_run / "metrics.json").read_text())
   out = tmp_path / "reused"
   out.mkdir()
@@ -255,7 +255,7 @@ def test_model_path_skips_learning_resolves_once_and_cleans_a_reused_out(
       calls[name] += 1
       return fn(*a, **k)
     return wrapped
-  monkeypatch.setattr(sims, "make_env", count("make_env", sims.make_env))
+  monkeypatch.setattr(robots, "make_env", count("make_env", robots.make_env))  # pipeline's
   monkeypatch.setattr(pipeline, "keys", count("keys", pipeline.keys))
   monkeypatch.setattr(pipeline, "_learn", lambda *a, **k: pytest.fail("EM ran"))
   with socket.socket() as s:  # a port nothing listens on
