@@ -67,14 +67,18 @@ def test_pipeline_gradient_matches_central_differences_on_the_wam():
   assert m["objective"][1] == penalty
   assert value == pytest.approx(np.mean(m["objective"]), rel=1e-12)
   assert np.all(np.isfinite(grad)) and np.max(np.abs(grad)) > 0
-  # Central differences per parameter (theta = log diag R), h = 1e-4.
+  # Central differences per parameter (theta = log diag R), h = 1e-4, on forward passes
+  # only (the Tuner's evaluate: the same figures, no adjoint), J = the mean of objective.
+  def value(t):
+    return float(np.mean(np.asarray(
+        st.tuner.evaluate(st.tuner.cost(t), st.model, batch)["objective"], np.float64)))
+
+  assert value(theta) == pytest.approx(float(np.mean(m["objective"])), rel=1e-12)
   h = 1e-4
   for i in range(theta.shape[0]):
     e = np.zeros(theta.shape[0])
     e[i] = h
-    up, _, _ = value_grad(theta + e)
-    dn, _, _ = value_grad(theta - e)
-    fd = (up - dn) / (2 * h)
+    fd = (value(theta + e) - value(theta - e)) / (2 * h)
     assert grad[i] == pytest.approx(fd, rel=2e-3, abs=1e-4 * np.max(np.abs(grad))), i
 
 
