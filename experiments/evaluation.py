@@ -12,24 +12,11 @@ the partner (`pushed`) the path over a window tells how far the robot yields (`s
 `pareto_front` marks the points no other point beats on every figure at once.
 """
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 import sims
-import tpgmm_jax as tg
 from experiments import objective
-from tpgmm_jax.frames import task_frames
-
-
-def reference_states(ev, model, origins, rotations) -> jax.Array:
-  """(T, n) the reference `zetabar_t` of one frame set (P, 3), (P, 3, 3): the one the gains
-  track (`tg.time_reference` of the Evaluator's kind), independent of R."""
-  dtype = model.means.dtype
-  a, b = task_frames(origins, rotations)
-  return tg.time_reference(tg.product(model, a, b), jnp.asarray(ev.times, dtype),
-                           ev.env.control_dt, ev.reference,
-                           tg.reproduction.reference_floor(ev.cov_floor)).state
 
 
 def following_partners(config, key, references, origins, duration: float, reach: float,

@@ -316,15 +316,18 @@ class Evaluator:
     """Frames (P, d), (P, d, d) and R (2d, 2d) -> ImpedanceGains (T leading)."""
     return self.controller(model, origins, rotations, cost).gains
 
-  def initial_pose(self, model, origins, rotations):
-    """(nv,) joints at the reference's start (the robot's `initial_pose`: the same reference
-    as the gains', `tg.time_reference`), independent of R."""
-    dtype = model.means.dtype
+  def reference_state(self, model, origins, rotations):
+    """(T, n) the reference `zetabar_t` the gains track for frames (P, d), (P, d, d)
+    (`tg.time_reference` of the configured kind), independent of R."""
     a, b = task_frames(origins, rotations)
-    ref = tg.time_reference(tg.product(model, a, b), jnp.asarray(self.times, dtype),
-                            self.env.control_dt, self.reference,
-                            tg.reproduction.reference_floor(self.cov_floor))
-    return robots.of(self.env).initial_pose(self.env, ref.state[0, :self.env.dim])
+    times = jnp.asarray(self.times, model.means.dtype)
+    return tg.time_reference(tg.product(model, a, b), times, self.env.control_dt, self.reference,
+                             tg.reproduction.reference_floor(self.cov_floor)).state
+
+  def initial_pose(self, model, origins, rotations):
+    """(nv,) joints at the reference's start (the robot's `initial_pose`), independent of R."""
+    ref = self.reference_state(model, origins, rotations)
+    return robots.of(self.env).initial_pose(self.env, ref[0, :self.env.dim])
 
   def rollout(self, model, origins, rotations, cost, human, key, q0=None):
     """One rollout: (sims.RolloutResult, all Riccati solves converged ()). `q0` (nv,):

@@ -195,7 +195,7 @@ def programs_for(config: Config, ev: Evaluator, push: Push, n_devices: int):
     fit = jax.jit(functools.partial(fit_all, k_max=int(max(sw.n_components)),
                                     max_iter=md.max_iter, init=md.init),
                   compiler_options=options)
-    refs = jax.jit(jax.vmap(jax.vmap(functools.partial(evaluation.reference_states, ev),
+    refs = jax.jit(jax.vmap(jax.vmap(ev.reference_state,
                                      in_axes=(None, 0, 0)), in_axes=(0, None, None)),
                    compiler_options=options)
     return fit, refs, make_program(ev, push, n_devices=n_devices,

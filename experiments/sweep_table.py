@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import evaluation, stats
+from experiments import evaluation, objective, stats
 
 AXES = ("x1", "x2", "x3")
 # Per-rollout figures in the csv's column order (objective first). The efforts are RMS
@@ -21,8 +21,7 @@ PARETO = ("tracking_error", "robot_rms_command", "human_rms_force")
 
 def valid(metrics: dict) -> np.ndarray:
   """(..., B) bool: the rollouts that count (stable, and started where asked)."""
-  ok = np.asarray(metrics["finite"], bool)
-  return ok & np.asarray(metrics.get("ik_ok", np.ones_like(ok)), bool)
+  return np.asarray(objective.counts(metrics), bool)
 
 
 def per_rollout_columns(out: dict, duration: float) -> dict:

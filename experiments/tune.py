@@ -237,8 +237,7 @@ def setup(ctx: pipeline.Context, progress) -> Setup:
 @jax.jit
 def _starts(ev, model, origins, rotations):
   """References (B, T, n) and initial joints (B, nv) of B frame sets (IK, forward only)."""
-  refs = jax.vmap(evaluation.reference_states, in_axes=(None, None, 0, 0))(
-      ev, model, origins, rotations)
+  refs = jax.vmap(ev.reference_state, in_axes=(None, 0, 0))(model, origins, rotations)
   q0 = jax.vmap(ev.initial_pose, in_axes=(None, 0, 0))(model, origins, rotations)
   return refs, q0
 
