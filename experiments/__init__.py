@@ -6,8 +6,9 @@ Run one with `python -m experiments run CONFIG` (see `experiments.__main__`) or,
 (`experiments.pipeline`: keys, demonstrations, learning, control times, new frames, the cost
 matrix, the Evaluator, partners, the input checks); each is a function
 `run(ctx, out_dir, recorder, progress) -> metrics dict`, registered in
-`experiments.config.KINDS`: quickstart / paper -> `experiments.reproduce.run`,
-sweep -> `experiments.sweep.run`, tune -> `experiments.tune.run`; no kind imports another.
+`experiments.runners.RUNNERS` (the sections each reads: `experiments.config.KINDS`):
+quickstart / paper -> `experiments.reproduce.run`, sweep -> `experiments.sweep.run`,
+tune -> `experiments.tune.run`; no kind imports another.
 Rerun is imported only by `experiments.record`, matplotlib only by `experiments.figures`.
 Importing `experiments` imports neither jax nor the simulation; `experiments.run` calls
 `tpgmm_jax.runtime.setup()` first, and judges its metrics (`experiments.verdict`).

@@ -20,7 +20,6 @@ Example:
 
 import contextlib
 import dataclasses
-import importlib
 import json
 import os
 import sys
@@ -43,14 +42,8 @@ def warn(message: str) -> None:
 
 def resolve_runner(kind: str):
   """The `run(ctx, out_dir, recorder, progress) -> metrics` function of a kind."""
-  module, _, name = config_lib.KINDS[kind].run.partition(":")
-  try:
-    return getattr(importlib.import_module(module), name)
-  except ModuleNotFoundError as e:
-    if e.name != module:
-      raise
-    raise ConfigError(f"experiment.kind: {kind!r} needs {module}, which is not installed "
-                      "in this checkout") from None
+  from experiments import runners  # imports jax: `import experiments` stays jax-free
+  return runners.RUNNERS[kind]
 
 
 @contextlib.contextmanager

@@ -10,7 +10,8 @@ same way. `write_toml` writes the resolved config back, with every key's comment
 This module is the face of four, one job each:
 
   config_schema  the sections and their keys (`Config`, `opt`, `ConfigError`)
-  config_kinds   `KINDS`: the function each `experiment.kind` runs and the sections it reads
+  config_kinds   `KINDS`: the sections each `experiment.kind` reads (its function:
+                 `experiments.runners.RUNNERS`)
   config_check   validation (`from_dict`): each key, then the cross-key rules
   config_files   shipped names and paths, overrides, TOML in and out (`load`, `write_toml`)
 """

@@ -1,5 +1,6 @@
-"""The experiment kinds: which function runs each `experiment.kind`, and the config sections
-it reads (unused sections in a file are an error: they would be silently ignored)."""
+"""The experiment kinds: the config sections each `experiment.kind` reads (unused sections in
+a file are an error: they would be silently ignored). jax-free; the function each kind runs is
+`experiments.runners.RUNNERS` (same names), imported only by `experiments.run`."""
 
 import dataclasses
 
@@ -8,17 +9,13 @@ COMMON_SECTIONS = ("experiment", "demos", "model", "control", "rollout", "record
 
 @dataclasses.dataclass(frozen=True)
 class Kind:
-  """An experiment kind: `run` as 'module:function' (`run(ctx, out_dir, recorder, progress)`,
-  ctx the resolved `experiments.pipeline.Context`) and the config sections it reads."""
-  run: str
+  """An experiment kind: the config sections it reads."""
   sections: tuple[str, ...]
 
 
 KINDS = {
-    "quickstart": Kind("experiments.reproduce:run", COMMON_SECTIONS + ("perturbation",
-                                                                       "frames")),
-    "paper": Kind("experiments.reproduce:run", COMMON_SECTIONS + ("perturbation", "frames")),
-    "sweep": Kind("experiments.sweep:run", COMMON_SECTIONS + ("sweep", "objective",
-                                                          "perturbation")),
-    "tune": Kind("experiments.tune:run", COMMON_SECTIONS + ("objective", "tune")),
+    "quickstart": Kind(COMMON_SECTIONS + ("perturbation", "frames")),
+    "paper": Kind(COMMON_SECTIONS + ("perturbation", "frames")),
+    "sweep": Kind(COMMON_SECTIONS + ("sweep", "objective", "perturbation")),
+    "tune": Kind(COMMON_SECTIONS + ("objective", "tune")),
 }

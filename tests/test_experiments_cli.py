@@ -235,6 +235,15 @@ def test_no_experiment_kind_imports_another(kind):
   assert not imported & (set(KINDS) - {kind}), imported
 
 
+def test_the_runners_registry_and_the_jax_free_kinds_name_the_same_kinds():
+  """`experiments.runners.RUNNERS` (the callables, imported by `run` only) and
+  `config.KINDS` (the sections each reads, read by the jax-free commands) agree."""
+  from experiments import reproduce, runners, sweep, tune
+  assert set(runners.RUNNERS) == set(config_lib.KINDS)
+  assert runners.RUNNERS["quickstart"] is runners.RUNNERS["paper"] is reproduce.run
+  assert (runners.RUNNERS["sweep"], runners.RUNNERS["tune"]) == (sweep.run, tune.run)
+
+
 def test_rollout_statistics_come_from_sims_summarize():
   """reproduce's per-metric {mean, std, max} and counts are `sims.summarize`'s, over the
   valid rollouts only (an unstable one and one that missed its start are left out)."""
