@@ -23,6 +23,7 @@ Progress goes to stderr and, with `--log FILE`, timestamped to FILE as it happen
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import re
@@ -90,7 +91,6 @@ def describe_configs() -> list[str]:
 
 def describe_keys() -> list[str]:
   """Every key of the schema: `section.key = default  # type; meaning (unit)`."""
-  import dataclasses
   lines = []
   for section in dataclasses.fields(config_lib.Config):
     cls = section.default.__class__
@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
   """Entry point; returns the exit code (2 for config / input errors, 3 for a failed run)."""
   args = _parser().parse_args(argv)
   if args.command == "run":
-    from tpgmm_jax import runtime
+    from tpgmm_jax import runtime  # lazy: list, keys, show and --help stay jax-free
     runtime.setup()
   try:
     if args.command == "list":

@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 from experiments import config as config_lib
-from experiments import compiling, estimate, outputs, plausibility, report, verdict
+from experiments import compiling, estimate, outputs, plausibility, record, report, verdict
 from experiments.config import Config, ConfigError
 from experiments.progress import Progress
 
@@ -42,7 +42,7 @@ def warn(message: str) -> None:
 
 def resolve_runner(kind: str):
   """The `run(ctx, out_dir, recorder, progress) -> metrics` function of a kind."""
-  from experiments import runners  # imports jax: `import experiments` stays jax-free
+  from experiments import runners  # lazy: `import experiments` stays jax-free
   return runners.RUNNERS[kind]
 
 
@@ -52,7 +52,7 @@ def _fast_compile_flags(config: Config):
   (XLA reads them when it starts; a fresh process): every compile gets them. `XLA_FLAGS` is
   restored afterwards. experiments' own jitted functions get them as compiler options
   either way (`experiments.compiling`)."""
-  from jax._src import xla_bridge
+  from jax._src import xla_bridge  # lazy: `import experiments` stays jax-free
   before = os.environ.get("XLA_FLAGS")
   if config.experiment.fast_compile and not xla_bridge.backends_are_initialized():
     extra = compiling.xla_flags()
@@ -75,7 +75,7 @@ def jax_settings(config: Config):
   (`TPGMM_JAX_CACHE`, default ~/.cache/tpgmm-jax/xla; `off` disables) makes reruns start
   fast; a cache directory the caller set already is kept as it is.
   """
-  import jax
+  import jax  # lazy: `import experiments` stays jax-free
   from jax._src import compilation_cache
   x64 = bool(jax.config.jax_enable_x64)
   cache = os.environ.get("TPGMM_JAX_CACHE", str(Path.home() / ".cache" / "tpgmm-jax" / "xla"))
@@ -115,7 +115,6 @@ def check_inputs(config: Config, *, connect: str | None = None, figures: bool = 
     raise ConfigError(f"experiment.seed: expected a value < 2^63 (a 64-bit seed), got "
                       f"{config.experiment.seed}")
   if connect:
-    from experiments import record
     try:
       record.parse_url(connect)
     except ValueError as e:
@@ -138,19 +137,19 @@ def check_inputs(config: Config, *, connect: str | None = None, figures: bool = 
         "margins (positive with this partner too), cannot see; use rollout.human = bell, "
         "or the planar robot")
   if config.demos.source == "npz" and not config.model.path:
-    from experiments import data
+    from experiments import data  # lazy: `import experiments` stays jax-free
     demos = data.from_npz(config.demos.path)
     plausibility.check(demos, config.rollout.robot, "demos.path")
     duration = _duration(demos)
   if config.model.path:
-    from experiments import saved
+    from experiments import saved  # lazy: `import experiments` stays jax-free
     loaded = saved.load(config.model.path)
     check_saved_robot(config, loaded.demos, config.model.path)
     plausibility.check(loaded.demos, config.rollout.robot, "model.path")
     duration = _duration(loaded.demos)
   if figures:
     try:
-      import experiments.figures  # noqa: F401
+      import experiments.figures  # noqa: F401  (lazy: matplotlib, optional)
     except ImportError as e:
       raise ConfigError(f"--figures: needs matplotlib (pip install -e '.[figures]'): {e}") from None
   return duration
@@ -164,7 +163,7 @@ def _duration(demos) -> float:
 
 def check_size(config: Config, duration: float, progress: Progress) -> estimate.Estimate:
   """Refuses (ConfigError) a run that cannot fit in memory; shows the estimate's line."""
-  import jax
+  import jax  # lazy: `import experiments` stays jax-free
   kind = config.experiment.kind
   wanted = config.sweep.n_devices if kind == "sweep" else config.tune.n_devices
   n_devices = (wanted or len(jax.devices())) if kind in ("sweep", "tune") else 1
@@ -195,7 +194,6 @@ def check_saved_robot(config: Config, demos, path) -> None:
 
 def _sinks(config: Config, name: str, stage: Path, spawn: bool, connect: str | None,
            figures: bool) -> list:
-  from experiments import record
   sinks = []
   if connect:
     host, port = record.parse_url(connect)
@@ -209,7 +207,7 @@ def _sinks(config: Config, name: str, stage: Path, spawn: bool, connect: str | N
         f"tpgmm-{name}", recording_id=f"{name}-seed{config.experiment.seed}",
         path=stage / "recording.rrd", spawn=spawn, connect=connect))
   if figures:
-    from experiments import figures as figures_lib
+    from experiments import figures as figures_lib  # lazy: matplotlib, optional
     sinks.append(figures_lib.FigureRecorder(stage))
   return sinks
 
@@ -255,7 +253,7 @@ def run(config_or_path, overrides=(), out=None, *, figures: bool = False, spawn:
       found later (then nothing is left in `out`), or another run writing into `out`.
     KeyboardInterrupt: Ctrl-C, raised within a fraction of a second (`interruptible`).
   """
-  from tpgmm_jax import runtime
+  from tpgmm_jax import runtime  # lazy: `import experiments` stays jax-free
   config, config_name = load_config(config_or_path, overrides)
   name = name or config_name
   duration = check_inputs(config, connect=connect, figures=figures, spawn=spawn)
@@ -310,7 +308,7 @@ def interruptible(fn, progress: Progress):
 
 def _run(config, name, stage, out_dir, progress, spawn, connect, figures, est) -> dict:
   config_lib.write_toml(relative_paths(config, out_dir), stage / "config.toml")
-  from experiments import pipeline, record
+  from experiments import pipeline  # lazy: `import experiments` stays jax-free
   recorder = record.Tee(_sinks(config, name, stage, spawn, connect, figures))
   start = time.perf_counter()
   runner = resolve_runner(config.experiment.kind)

@@ -28,6 +28,6 @@ def xla_flags() -> str:
 def jit(fn, *, fast_compile: bool = False, static_argnames: tuple[str, ...] = ()):
   """`jax.jit(fn)` with `compiler_options(fast_compile)`; cached per arguments (the 64 most
   recent: a long-lived process does not keep every program it ever compiled)."""
-  import jax
+  import jax  # lazy: `import experiments` stays jax-free
   return jax.jit(fn, static_argnames=static_argnames,
                  compiler_options=compiler_options(fast_compile))

@@ -4,6 +4,7 @@ and the resolved config written back as TOML with every key's comment, so that a
 
 import dataclasses
 import json
+import tempfile
 import tomllib
 from pathlib import Path
 
@@ -89,7 +90,6 @@ def override(config: Config, overrides: tuple[str, ...] = ()) -> Config:
   """A Config with `--set`-style overrides applied (validated as `load` does)."""
   if not overrides:
     return config
-  import tempfile
   with tempfile.TemporaryDirectory() as tmp:
     path = Path(tmp) / "config.toml"
     write_toml(config, path)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import compiling, plausibility
+from experiments import compiling, demo_cache, plausibility
 from experiments.config import Config, ConfigError
 from sims import demos as sims_demos, robots
 
@@ -119,5 +119,4 @@ def load_demos(config: Config, key, env) -> Demos:
   on `env` (the run's `sims.Env`, `pipeline.Context.env`)."""
   if config.demos.source == "npz":
     return from_npz(config.demos.path)
-  from experiments import demo_cache
   return demo_cache.cached(config, key, lambda: from_sim(config, key, env))

@@ -22,6 +22,7 @@ import pickle
 import tempfile
 from pathlib import Path
 
+import jax
 import numpy as np
 
 _ROOT = Path(__file__).resolve().parents[1]
@@ -60,7 +61,6 @@ def code_version() -> str:
 
 def entry_key(config, key) -> str:
   """The content hash naming a config's (and key's) demonstrations."""
-  import jax
   h = hashlib.sha256()
   sections = {"demos": dataclasses.asdict(config.demos),
               "rollout": dataclasses.asdict(config.rollout),
@@ -84,7 +84,6 @@ def cached(config, key, compute):
         return pickle.load(f)
     except Exception:  # a truncated or stale entry: recompute it
       pass
-  import jax
   # jax arrays as numpy (pickled without a device); other leaves as they are. The same object
   # is returned on a miss as is later loaded on a hit.
   demos = jax.tree.map(lambda x: np.asarray(x) if isinstance(x, jax.Array) else x, compute())

@@ -77,7 +77,7 @@ def estimate(config: Config, duration: float, n_devices: int = 1) -> Estimate:
 def available_bytes() -> tuple[float, str]:
   """(bytes, where): the memory a run may use: the first device's limit on an accelerator,
   else the host's available memory (`MemAvailable`)."""
-  import jax
+  import jax  # lazy: `import experiments` stays jax-free
   device = jax.devices()[0]
   stats = device.memory_stats() if device.platform != "cpu" else None
   if stats and stats.get("bytes_limit"):

@@ -35,7 +35,7 @@ import tpgmm_jax as tg
 from sims import robots
 from tpgmm_jax.frames import task_frames
 from experiments import data as data_lib
-from experiments import compiling, objective
+from experiments import compiling, objective, saved, sharding
 from experiments.config import KINDS, Config, ConfigError
 from experiments.frames import check_reach, frame_poses, new_frames, tasks  # noqa: F401
 
@@ -154,7 +154,6 @@ def check_components(k: int, demos: data_lib.Demos, key: str = "model.n_componen
 
 def check_devices(n_devices: int, key: str) -> int:
   """The number of devices `n_devices` (0: all) means; ConfigError naming `key` if too many."""
-  from experiments import sharding
   try:
     return len(sharding.devices(n_devices))
   except ValueError as e:
@@ -168,7 +167,6 @@ def check_devices(n_devices: int, key: str) -> int:
 def demonstrations(ctx: Context) -> data_lib.Demos:
   """The config's demonstrations (those saved with the model when `model.path` is set)."""
   if ctx.config.model.path:
-    from experiments import saved
     return check_demos(saved.load(ctx.config.model.path).demos, ctx.env)
   return check_demos(data_lib.load_demos(ctx.config, ctx.keys["demos"], ctx.env), ctx.env)
 
@@ -212,7 +210,6 @@ def learn(config: Config, demos: data_lib.Demos, key: jax.Array) -> Learned:
   """TP-GMM from the demonstrations, or the one saved at `model.path` (no EM then)."""
   X = frames_data(config, demos)
   if config.model.path:
-    from experiments import saved
     s = saved.load(config.model.path)
     dtype = jnp.dtype(config.experiment.dtype)
     return Learned(X, jax.tree.map(lambda a: jnp.asarray(a, dtype), s.model), s.info, s.bic)

@@ -125,7 +125,7 @@ class Recorder:
 
   def __init__(self, app_id: str, recording_id: str, path: Path | None = None,
                spawn: bool = False, connect: str | None = None):
-    import rerun as rr
+    import rerun as rr  # lazy: an optional dependency, only for recordings (conftest)
     import rerun.blueprint as rrb
 
     self.rr, self.rrb = rr, rrb

@@ -8,6 +8,8 @@ import math
 
 import numpy as np
 
+from experiments import paper_checks
+
 # Units of the reported figures, by metric name (a per-rollout metric or a summary key).
 UNITS = {
     "placement_error": "m", "reference_miss": "m", "release_tracking": "m",
@@ -117,7 +119,6 @@ def summary(name: str, out_dir, metrics: dict) -> str:
     lines.append(f"  {_label(group)}: {inner}")
   checks = metrics.get("paper_checks")
   if checks:
-    from experiments import paper_checks
     lines.append("  the paper's claims on the nominal reproduction (each ratio > 1 where the "
                  "claim holds):")
     for key, c in checks.items():
@@ -127,7 +128,6 @@ def summary(name: str, out_dir, metrics: dict) -> str:
   lines += compliance_lines(metrics)
   claims = metrics.get("paper_claims")
   if claims:
-    from experiments import paper_checks
     lines.append("  the paper's claims over the run's reproductions (median, interval, fraction):")
     lines += [f"    {line}" for line in paper_checks.describe(claims)]
   return "\n".join(lines)

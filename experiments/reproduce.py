@@ -26,7 +26,7 @@ from experiments import data as data_lib
 from experiments import frames as frames_lib
 from experiments import paper_checks, pipeline, saved, simulate
 from experiments import world as world_lib
-from sims import robots
+from sims import payload, robots, stability
 
 
 def gain_limits(gains, physics_dt: float) -> dict:
@@ -61,7 +61,6 @@ def gain_limits(gains, physics_dt: float) -> dict:
 def stability_report(gains, physics_dt: float, human) -> dict:
   """`sims.stability.report` of gains (B, T leading) with the partner's impedance of `human`
   (model (a): its stiffness and damping, the largest over the batch)."""
-  from sims import stability
   k_h = float(np.max(np.asarray(human.stiffness)))
   d_h = float(np.max(np.asarray(human.damping)))
   return stability.report(gains.stiffness, gains.damping, gains.force_gain, physics_dt,
@@ -107,7 +106,6 @@ def compliance_report(env, gains, good, sim, times) -> dict:
   names = ("x1", "x2", "x3")[:felt.shape[-1]]
   kp = np.diagonal(mask(gains.stiffness), axis1=-2, axis2=-1)[good]
   kv = np.diagonal(mask(gains.damping), axis1=-2, axis2=-1)[good]
-  from sims import stability
   k_h = np.linspace(0.0, 1000.0, 11)  # N/m: passive partners from slack to stiff
   coupled = min(float(stability.coupled_stiffness(mask(gains.stiffness)[good], kf[good],
                                                   k).min()) for k in k_h)
@@ -121,7 +119,6 @@ def compliance_report(env, gains, good, sim, times) -> dict:
                                                  axis=-1)[good].max()),
          "max_command_t0": float(np.max(np.linalg.norm(sim.command_t0, axis=-1))),
          "times": t.tolist(), "felt_mass": felt[0].tolist()}
-  from sims import payload
   lift = np.asarray(payload.lift(jax.tree.map(lambda a: a[0], h), t))
   mob = robots.of(env).mobility(env, sim.nominal.q, lift)
   margin = np.linalg.eigvalsh(0.5 * (mob - kf[0] + np.swapaxes(mob - kf[0], -1, -2)))[:, 0]

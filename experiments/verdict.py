@@ -19,6 +19,7 @@ counts unstable and unreached rollouts together, against `max_unstable_fraction`
 means). A figure a run does not report is not judged.
 """
 
+import dataclasses
 import math
 
 EXIT_FAILED = 3
@@ -122,7 +123,6 @@ def judge(metrics: dict, bounds) -> dict:
     the grid points, each prefixed with its index); for a sweep also `points` (G) and
     `points_failed` (how many grid points breach a bound); `bounds` (the `[verdict]` used).
   """
-  import dataclasses
   out = {"bounds": dataclasses.asdict(bounds)}
   grid = metrics.get("grid")
   if isinstance(grid, list) and grid:

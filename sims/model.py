@@ -18,6 +18,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from sims import wam
+
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 MODEL_NAMES = ("arm3", "wam")
 
@@ -91,14 +93,12 @@ def load_mj_model(name: str, object_mass: float | None = None) -> mujoco.MjModel
       raise ValueError("object_mass: only the WAM's object can be resized (robot 'wam')")
     return mujoco.MjModel.from_xml_path(os.path.join(ASSETS, "arm3.xml"))
   if name == "wam":
-    from sims import wam  # pylint: disable=g-import-not-at-top  (written beside this module)
     return wam.load_model(object_mass)
   raise ValueError(f"model_name: expected one of {MODEL_NAMES}, got {name!r}")
 
 
 def _constants(name: str, m: mujoco.MjModel):
   if name == "wam":
-    from sims import wam  # pylint: disable=g-import-not-at-top
     return (np.asarray(wam.JOINT_RANGES, float), np.asarray(wam.HOME_QPOS, float),
             np.asarray(wam.TORQUE_LIMITS, float))
   limits = np.max(np.abs(m.actuator_ctrlrange), axis=1)

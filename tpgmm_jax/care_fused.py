@@ -32,6 +32,8 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
 
 from tpgmm_jax import _validate, care, care_path
 from tpgmm_jax import lane_ops as lo
@@ -178,9 +180,6 @@ def _run_xla(q_t, s0, a_c, g_c, a, g, n, opts):
 
 def _run_pallas(q_t, s0, a_c, g_c, a, g, n, opts, block, num_warps):
   """`_run_xla` as one Triton kernel: `block` lanes per program, the T loop inside."""
-  from jax.experimental import pallas as pl
-  from jax.experimental.pallas import triton as plgpu
-
   t_len, npk, bsz = q_t.shape
   nn = n * n
 

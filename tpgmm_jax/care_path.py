@@ -243,7 +243,7 @@ def _fused_vmappable(path_static, consts):
   """`_solve_path` whose vmap over trajectories (Q batched; A, B, R shared) is one
   `care_fused` program for the batch (`jax.custom_batching.custom_vmap`); any other
   batching vmaps `_solve_path` itself."""
-  from tpgmm_jax import care_fused
+  from tpgmm_jax import care_fused  # lazy: care_fused imports this module
 
   max_newton, newton_tol, rtol, max_iter, refine = path_static[:5]
   single = lambda a, b, q, r: _solve_path(a, b, q, r, *path_static)  # noqa: E731
@@ -355,7 +355,7 @@ def solve_care_path(a, b, q, r, *, max_newton: int = 24, newton_tol: float | Non
     raise ValueError(f"smith_doublings: expected a non-negative int, got {smith_doublings!r}")
   consts = None
   if fused:
-    from tpgmm_jax import care_fused
+    from tpgmm_jax import care_fused  # lazy: care_fused imports this module
     consts = care_fused.constants(a, b, r)
   static = (max_newton, newton_tol, rtol, max_iter, refine, smith_doublings, bool(elementwise),
             consts)

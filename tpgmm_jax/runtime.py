@@ -21,6 +21,9 @@ import importlib.metadata
 import os
 import sys
 
+import jax
+from jax._src import xla_bridge
+
 FLAG = "--xla_cpu_use_fusion_emitters"
 INTRA_OP_THREADS_MIN = 8
 
@@ -35,13 +38,6 @@ def needs_flag() -> bool:
     return False
 
 
-def _backend_started() -> bool:
-  if "jax" not in sys.modules:
-    return False
-  from jax._src import xla_bridge
-  return xla_bridge.backends_are_initialized()
-
-
 def setup(stream=None) -> bool:
   """Sets `PJRT_NPROC` and, for jaxlib 0.10.x, the CPU fusion-emitter flag (module docstring)
   if no jax backend has started yet; idempotent.
@@ -53,13 +49,12 @@ def setup(stream=None) -> bool:
   """
   global _warned
   flags = os.environ.get("XLA_FLAGS", "")
-  if not _backend_started():
+  if not xla_bridge.backends_are_initialized():
     if "PJRT_NPROC" not in os.environ and "NPROC" not in os.environ:
       os.environ["PJRT_NPROC"] = str(max(INTRA_OP_THREADS_MIN, 4 * (os.cpu_count() or 1)))
     if needs_flag() and FLAG not in flags:
       os.environ["XLA_FLAGS"] = f"{flags} {FLAG}=false".strip()
     return True
-  import jax
   if not needs_flag() or FLAG in flags or jax.default_backend() != "cpu":
     return True
   if not _warned:
