@@ -20,14 +20,8 @@ Backends: "pallas" (a Triton kernel, GPU only; lanes per program `block`), "xla"
 lane code as one `lax.fori_loop` over t of fused elementwise XLA ops; any device, the CPU
 reference of the kernel), "auto" (pallas on a GPU, else xla).
 Gradients: `jax.custom_vjp` per step by the implicit function theorem (`care_path`'s).
-
-Status: the kernel lowers to Triton and, in Pallas' interpret mode on the CPU, equals the XLA
-backend bitwise; on an H200 (jax 0.11.2) its compile had not finished after about two
-minutes (the whole step, ~20k operations, is one kernel), so its GPU speed is unmeasured
-(benchmarks/RESULTS.md).
+The Pallas kernel's GPU compile and speed: benchmarks/RESULTS.md.
 """
-
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -276,24 +270,13 @@ def _solve_paths(a, b, q, r, static):
   return _fall_back(out, a, b, q, r, max_iter, refine, rtol, fallback_chunk)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
-def _care_paths(a, b, q, r, static):
-  return _solve_paths(a, b, q, r, static)
-
-
-def _care_paths_fwd(a, b, q, r, static):
-  out = _solve_paths(a, b, q, r, static)
-  return out, (out.S, a, b, q, r)
-
-
-def _care_paths_bwd(static, res, cot):
-  s, a, b, q, r = res
-  da, db, dq, dr = jax.vmap(care_path.path_vjp, (0, None, None, 0, None, 0))(
-      s, a, b, q, r, cot.S)
+def _paths_vjp(s, a, b, q, r, sbar):
+  """`care_path.path_vjp` per trajectory; the shared A, B, R's cotangents summed over B."""
+  da, db, dq, dr = jax.vmap(care_path.path_vjp, (0, None, None, 0, None, 0))(s, a, b, q, r, sbar)
   return da.sum(0), db.sum(0), dq, dr.sum(0)
 
 
-_care_paths.defvjp(_care_paths_fwd, _care_paths_bwd)
+_care_paths = care_path.with_implicit_vjp(_solve_paths, _paths_vjp)
 
 
 def solve_care_paths(a, b, q, r, *, max_newton: int = 6, newton_tol: float | None = None,

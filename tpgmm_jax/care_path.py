@@ -1,34 +1,29 @@
 """Eq. (21) along a trajectory: one CARE per control step, each warm-started from the last.
 
-The paper solves `A^T S_t + S_t A - S_t G S_t + Q_t = 0`, `G = B R^{-1} B^T`, at every step
-(`care.solve_care_result`). Along a GMR trajectory Q_t varies smoothly, so S_{t-1} is close
-to S_t, and Newton's method on Eq. (21) (Kleinman 1968)
+Newton's method on Eq. (21), `F_t(S) = A^T S + S A - S G S + Q_t = 0`, `G = B R^{-1} B^T`
+(Kleinman 1968):
 
   `(A - G S_k)^T E + E (A - G S_k) = -F_t(S_k)`,  `S_{k+1} = S_k + E`,
-  `F_t(S) = A^T S + S A - S G S + Q_t`,
 
-started from it converges quadratically in one to three steps. With R constant in t, G is too,
-so `A - G S_{t-1}` is the previous step's closed loop, which is Hurwitz: the start is
-stabilizing, and from a stabilizing start Kleinman's iteration converges to the stabilizing
-solution monotonically (after its first step), however far Q_t is from Q_{t-1}. This module
-runs that as one `lax.scan` forward in t; the first step is a full `care` solve.
+each Lyapunov equation by Smith's doubling (`solve_lyapunov_smith`). Along a GMR trajectory
+Q_t varies smoothly, so S_{t-1} is a close start; with R constant in t, `A - G S_{t-1}` is
+the previous step's closed loop, Hurwitz, and from a stabilizing start Kleinman's iteration
+converges to the stabilizing solution (monotonically after its first update), however far Q_t
+is from Q_{t-1}. One `lax.scan` forward in t; step 0 is a full `care.solve_care_result`.
 
 Start of each step: `2 S_{t-1} - S_{t-2}` where its residual is the smaller, else S_{t-1};
 one restart from S_{t-1} if the extrapolation's first update diverges. Stopping: the update
 below `newton_tol` relative (1e-11 float64, 1e-5 float32), or the next one predicted below
 it from the quadratic rate, or rounding stalling the decrease; at most `max_newton` updates.
 
-Each Newton step's Lyapunov equation: Smith's doubling (`solve_lyapunov_smith`).
-
 Checks (`converged`): Newton stopped by its tolerance, S_t finite, the relative residual
-below `rtol`, S_t positive definite (with Q_t > 0 that makes `A - G S` Hurwitz: the
-stabilizing-solution check). A failed step does not spread (the next starts from the last
-good one), and after the scan every failed step is solved again from scratch by
-`care.solve_care_result` (`fallback[t]` says which; `converged[t]` is then that solve's).
+below `rtol`, S_t positive definite (with Q_t > 0: `A - G S` Hurwitz). A failed step does not
+spread (the next starts from the last good one); after the scan each is solved again from
+scratch by `care.solve_care_result` (`fallback[t]`; `converged[t]` is then that solve's).
 
-Gradients: `jax.custom_vjp`, per step by the implicit function theorem as in `care` (the
-warm start changes how S_t is found, not what it is): `Lambda_t` solves
-`A_c Lambda + Lambda A_c^T + Sbar_t = 0` and the cotangents are the vjp of `F_t` at Lambda_t.
+Gradients: `jax.custom_vjp` per step by the implicit function theorem, as in `care` (the warm
+start changes how S_t is found, not what it is): `Lambda_t` solves
+`A_c Lambda + Lambda A_c^T + Sbar_t = 0`; the cotangents are the vjp of `F_t` at Lambda_t.
 """
 
 import functools
@@ -264,19 +259,22 @@ def _fused_vmappable(path_static, consts):
   return f
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
-def _care_path(a, b, q, r, static):
-  return _primal(a, b, q, r, static)
+def with_implicit_vjp(solve, vjp):
+  """`solve(a, b, q, r, static) -> care.CareResult` (`static` hashable, not differentiated)
+  with the implicit-function-theorem gradient `vjp(S, a, b, q, r, Sbar) -> (Abar, Bbar,
+  Qbar, Rbar)` at its solution S (`path_vjp`, or its batched form in `care_fused`)."""
+  f = jax.custom_vjp(solve, nondiff_argnums=(4,))
 
+  def fwd(a, b, q, r, static):
+    out = solve(a, b, q, r, static)
+    return out, (out.S, a, b, q, r)
 
-def _care_path_fwd(a, b, q, r, static):
-  out = _primal(a, b, q, r, static)
-  return out, (out.S, a, b, q, r)
+  def bwd(static, res, cot):
+    del static
+    return vjp(*res, cot.S)
 
-
-def _care_path_bwd(static, res, cot):
-  s, a, b, q, r = res
-  return path_vjp(s, a, b, q, r, cot.S)
+  f.defvjp(fwd, bwd)
+  return f
 
 
 def path_vjp(s, a, b, q, r, sbar):
@@ -293,7 +291,7 @@ def path_vjp(s, a, b, q, r, sbar):
   return vjp(sym(lam))
 
 
-_care_path.defvjp(_care_path_fwd, _care_path_bwd)
+_care_path = with_implicit_vjp(_primal, path_vjp)
 
 
 def solve_care_path(a, b, q, r, *, max_newton: int = 24, newton_tol: float | None = None,
@@ -318,9 +316,9 @@ def solve_care_path(a, b, q, r, *, max_newton: int = 24, newton_tol: float | Non
     fused: static; under vmap over trajectories (Q batched; A, B, R shared), solve the
       batch as one `care_fused` program (on a GPU one Pallas kernel; the same method and
       budgets, Smith's doublings to eps within 24, failed steps falling back as here)
-      instead of vmapping the scan. Opt-in: the kernel's GPU compile is long (over 2
-      minutes on an H200, benchmarks/RESULTS.md). Unbatched calls and other batchings run
-      the scan as without it.
+      instead of vmapping the scan. Opt-in: the kernel's GPU compile is long
+      (benchmarks/RESULTS.md). Unbatched calls and other batchings run the scan as
+      without it.
 
   Returns:
     `care.CareResult` with a T axis, as the vmapped per-step solves return: S (T, n, n),
