@@ -6,8 +6,8 @@ kick, the watchdog writes one line to stderr naming the stage and the limit, and
 process with exit code 4 (`os._exit`: a thread stuck inside XLA cannot be interrupted, and
 Python's normal exit would wait for it). `timeout_s = 0` disables it.
 
-It exists because a CPU deadlock in jaxlib's batched triangular solves once hung a tuning run
-with no CPU use and no message (docs/closed_loop.md, "Known issues"); a last resort, not a fix.
+It guards against the CPU deadlock of jaxlib's batched LAPACK kernels, which stops a run with
+no CPU use and no message (docs/closed_loop.md, "Known issues"); a last resort, not a fix.
 """
 
 import os

@@ -20,7 +20,7 @@ Inertia shaping (option `shape_inertia`, on by default): with Eq. (2) alone an e
 force f at the end-effector accelerates it by `Lambda^{-1} f`, not by f as Eq. (16) assumes.
 Adding `J^T (Lambda [f; 0] - [f; hold m_f])` makes it `xdd = u + f` (and, as far as the
 orientation is held, cancels the partner's moment m_f), the unit-mass model of Eq. (16)
-(NOTATION.md, Section III). f and m_f are the payload-compensated wrist force and moment
+(docs/notation.md, Section III). f and m_f are the payload-compensated wrist force and moment
 (`sims.sensing`): the partner's wrench, not the raw reading with the object's own inertia in
 it. Without shaping the plant is `xdd = u + Lambda^{-1} f` (the option stays, to measure).
 

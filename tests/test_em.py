@@ -134,7 +134,8 @@ def _seeded_fits(keys, Xs, k):
 
 
 def test_log_likelihood_non_decreasing_20_seeds():
-  """Without the ridge (reg = 0) EM never decreases the likelihood (NOTATION.md)."""
+  """Without the ridge (reg = 0) EM never decreases the likelihood (docs/notation.md, "The
+  likelihood property")."""
   rng = np.random.default_rng(7)
   Xs = []
   for _ in range(20):

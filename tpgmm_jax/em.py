@@ -1,7 +1,7 @@
 """Expectation-maximization for the task-parameterized GMM, in log space (Section IV).
 
 A datapoint is one time step seen from all P frames, `X_t = {X_t^(j)}_j`, and its likelihood
-under component i is the product over frames (NOTATION.md, "TP-GMM"):
+under component i is the product over frames (docs/notation.md, "TP-GMM and its EM"):
 
   E-step: `h_{t,i} = pi_i prod_j N(X_t^(j) | mu_i^(j), Sigma_i^(j)) / sum_k (same for k)`,
   M-step: `pi_i = sum_t h_{t,i} / M`, `mu_i^(j) = sum_t h_{t,i} X_t^(j) / sum_t h_{t,i}`,

@@ -11,7 +11,7 @@ from tpgmm_jax import _validate
 
 
 def to_frames(data: jax.Array, A: jax.Array, b: jax.Array) -> jax.Array:
-  """Observes every demonstration from each of its P frames (Section IV, NOTATION.md).
+  """Observes every demonstration from each of its P frames (Section IV, docs/notation.md).
 
   `X_t^(j) = A_j^{-1} (xi_t - b_j)`, computed by a linear solve: `A` need not be orthonormal,
   only invertible. Frames may be fixed per demonstration or vary with time.

@@ -183,7 +183,7 @@ def infinite_horizon_gains(a, b, q, r, c, *, care_solver: str = "auto", max_iter
     raise ValueError("care_solver: 'path' needs one R for every step, got R of shape "
                      f"{np.shape(r)}; use 'per_step'")
   # "auto": the path on the CPU (1.4-3.1x faster per rollout there), the per-step solves on
-  # an accelerator, where the path's sequential small-matrix steps ran 0.2-0.8x their speed
+  # an accelerator, where the path's sequential small-matrix steps run at 0.2-0.8x their speed
   # (H100, B = 1,024-32,768 trajectories; benchmarks/RESULTS.md, "Library speed").
   use_path = one_r and (care_solver == "path" or (
       care_solver == "auto" and jax.default_backend() == "cpu"))
@@ -203,7 +203,7 @@ def finite_ode_gains(a, b, q, r, c, dt, *, substeps: int = 4, max_iter: int = 40
   """Finite horizon in continuous time: the Riccati ODE backwards from Eq. (21) at t = T-1.
 
   `-S' = A^T S + S A - S G S + Q_t` and `-d' = (A - G S)^T d - S c_t` (the time-varying
-  Eqs. (21)-(22), NOTATION.md "Finite horizon"), RK4 with `substeps` per interval
+  Eqs. (21)-(22), docs/notation.md, "Finite horizon"), RK4 with `substeps` per interval
   (`lqr.riccati_ode`), from the stationary solution of the last step; the gain and
   feedforward of Eqs. (19)-(20).
 

@@ -16,7 +16,7 @@ from jax.scipy.linalg import solve_triangular
 from tpgmm_jax import _validate
 
 # Full float32 accuracy in every matmul: on GPUs JAX's default lets float32 dots run in TF32
-# (10-bit mantissa), too coarse for covariances (STACK.md, "Riccati").
+# (10-bit mantissa), too coarse for covariances (docs/runtime.md, "Matmul precision on GPUs").
 HIGHEST = jax.lax.Precision.HIGHEST
 
 

@@ -1,7 +1,7 @@
 """Small dense linear algebra shared by the Riccati and gains modules.
 
 Every product is at `Precision.HIGHEST` (on GPUs JAX's default runs float32 products in TF32,
-which costs three digits: shared/STACK.md); SPD systems are solved through a Cholesky factor,
+which costs three digits: docs/runtime.md); SPD systems are solved through a Cholesky factor,
 never an inverse.
 """
 

@@ -6,7 +6,7 @@ call `setup()` before their first computation. It sets, only where the user chos
 
 1. `--xla_cpu_use_fusion_emitters=false` in `XLA_FLAGS`, for jaxlib 0.10.x only: with it on,
    vmapped MJX (and other wide vmapped programs) run about 50-500x slower on the CPU
-   (`../shared/STACK.md`). jaxlib 0.11 does not know the flag and aborts on it.
+   (docs/runtime.md). jaxlib 0.11 does not know the flag and aborts on it.
 2. `PJRT_NPROC`, the CPU client's intra-op pool size, to `INTRA_OP_THREADS_MIN` at least
    (4 per core): jaxlib's batched LAPACK kernels split their batch over that pool and wait for
    the pieces on it, so as many concurrent LAPACK calls as the pool has threads hang the run

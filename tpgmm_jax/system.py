@@ -53,7 +53,7 @@ def discretize(a: jax.Array, b: jax.Array, dt) -> tuple[jax.Array, jax.Array]:
   `B_d = int_0^dt expm(A s) ds B = sum_{k<n} A^k dt^(k+1) / (k+1)! B`: both series end
   because A is nilpotent, so they are exact (for Eq. (16), `A^3 = 0`:
   `A_d = I + A dt + A^2 dt^2 / 2`, `B_d = (I dt + A dt^2 / 2 + A^2 dt^3 / 6) B`).
-  Used by the finite-horizon recursion (NOTATION.md, "Finite horizon").
+  Used by the finite-horizon recursion (docs/notation.md, "Finite horizon").
 
   Args:
     a: (n, n) nilpotent system matrix (checked when concrete).
