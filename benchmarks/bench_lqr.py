@@ -38,7 +38,7 @@ from timing import Stopwatch, Table, device_line, say, timed  # noqa: E402
 from tpgmm_jax import lqr  # noqa: E402
 
 N_STATE, N_CTRL = 8, 4
-PUBLISHED_US = 39.0  # DiffMPC, per solve, on a GPU (issue 24)
+PUBLISHED_US = 39.0  # DiffMPC's published figure, per solve, on a GPU
 
 
 def problem_data(batch: int, seed: int):

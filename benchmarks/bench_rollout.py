@@ -1,6 +1,6 @@
 """Closed-loop rollout throughput: vmapped MJX (controller in the loop) vs MuJoCo C on the CPU.
 
-What is timed (issue 4):
+What is timed:
   * `sims.rollout_batch` on the WAM: PD impedance (Eq. (5)) -> OSC (Eq. (2), orientation hold,
     null-space damping, torque clip) -> MJX physics, the partner (model (a)) at the handle and
     the wrist sensor, per physics step; env-steps/s = B * T * n_sub / wall time (after compile).

@@ -1,4 +1,4 @@
-"""The test suite on the accelerator: `benchmarks/gpu_run.sh tests` (issue 14).
+"""The test suite on the accelerator: `benchmarks/gpu_run.sh tests`.
 
 Runs `python -m pytest` (the suite's own selection: `-m 'not slow'`) on the default jax
 backend, streams pytest's per-test lines, then prints the device, the versions and the

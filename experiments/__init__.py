@@ -15,4 +15,5 @@ Importing `experiments` imports neither jax nor the simulation; `experiments.run
 """
 
 from experiments.api import run  # noqa: F401
-from experiments.compiling import FAST_COMPILE_OPTIONS, jit  # noqa: F401  (the old names)
+# `experiments.jit` and `experiments.FAST_COMPILE_OPTIONS`, from `experiments.compiling`
+from experiments.compiling import FAST_COMPILE_OPTIONS, jit  # noqa: F401

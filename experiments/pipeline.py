@@ -174,9 +174,9 @@ def demonstrations(ctx: Context) -> data_lib.Demos:
 def init_model(key, X, n_components: int, *, reg, method: str, n_active=None) -> tg.TPGMM:
   """The EM's initial TP-GMM (`model.init`): K equal time bins, or k-means in the frames.
 
-  Time bins are the default: for a time-driven reproduction (GMR on t) EM from k-means
-  settled, for some seeds, on components that mix phases of the task in time, and the
-  reference missed the target by up to 13 cm at the release (docs/closed_loop.md, "EM
+  Time bins are the default: a time-driven reproduction (GMR on t) needs components
+  localized in time, and EM from k-means can settle on components that mix phases of the
+  task, so that the reference misses the target at the release (docs/closed_loop.md, "EM
   initialization").
   """
   if method == "time_slices":
