@@ -2,32 +2,26 @@
 
 Each claim is a ratio whose value above 1 means the claim holds on one reproduction:
 
-- Fig. 6 (r = 0.01): "at the beginning and end the robot is less stiff along x1 and stiffer
-  along x2, x3; while carrying, stiff along x1 and compliant in the (x2, x3) plane", read on
-  the diagonal of the stiffness `K^P_t`, averaged over a phase of the task:
-    fig6_begin_x2x3_over_x1 = min(mean K^P_22, mean K^P_33) / mean K^P_11, first `phase`;
-    fig6_end_x2x3_over_x1 = the same over the last `phase` of the task;
-    fig6_carry_x1_over_x2x3 = mean K^P_11 / max(mean K^P_22, mean K^P_33), the middle
-      `phase` (centred at half time).
-- Fig. 7: "under perturbation forces the robot resists deviations along x1 and lets x3 deviate
-  in the middle of the task": two runs pushed at the grip (where the wrist sensor sees the
-  push, as the person pushes the end-effector in the paper) by the same pulse at mid-task,
-  one along x1 and one along x3; the deviation from the unperturbed run along the push,
-  signed (positive: the robot yields in the direction it is pushed), at its largest:
-    fig7_mid_deviation_x3_over_x1 = dev_3 / dev_1 (each floored at the resolution), and 0
-      when either run moved against its push by more than the resolution (a robot that
-      pushes back is not compliant, whatever the ratio).
+- Fig. 6 (r = 0.01), "at the beginning and end the robot is less stiff along x1 and stiffer
+  along x2, x3; while carrying, stiff along x1 and compliant in the (x2, x3) plane", on the
+  diagonal of the stiffness `K^P_t` averaged over a `phase` of the task (first, last, or
+  centred at half time):
+    fig6_begin_x2x3_over_x1 / fig6_end_x2x3_over_x1 = min(K^P_22, K^P_33) / K^P_11;
+    fig6_carry_x1_over_x2x3 = K^P_11 / max(K^P_22, K^P_33).
+- Fig. 7, "under perturbation forces the robot resists deviations along x1 and lets x3
+  deviate in the middle of the task": two runs pushed at the grip by the same mid-task pulse,
+  along x1 and along x3; dev_k is the largest signed deviation from the unpushed run along
+  the push (positive: the robot yields):
+    fig7_mid_deviation_x3_over_x1 = dev_3 / dev_1, and 0 when either run moved against its
+    push by more than the resolution (a robot that pushes back is not compliant).
+Planar tasks (d = 2): x2, the vertical, takes the place of "x2, x3" and of x3.
 
-Planar tasks (d = 2): x2 is the vertical and takes the place of "x2, x3" and of x3.
-
-Resolution: every numerator and denominator is floored before the ratio is taken
-(`DEVIATION_RESOLUTION` = 0.05 mm, `STIFFNESS_RESOLUTION` = 1 s^-2 on the unit-mass model of
-Eq. (16)), so a quantity too small to mean anything cannot make a ratio explode.
-
-Spread: `claims` / `summarize` report, per claim over a batch of reproductions, the median
-with a bootstrap interval (seeds, then reproductions within a seed), the fraction holding
-with its Wilson interval, and a verdict: "holds" when the median's interval lies above 1,
-"fails" below, "undecided" otherwise ("too few" under `MIN_REPRODUCTIONS`).
+Every numerator and denominator is floored at its resolution (`DEVIATION_RESOLUTION` = 0.05
+mm, `STIFFNESS_RESOLUTION` = 1 s^-2 on the unit mass of Eq. (16)) before the ratio is taken.
+Over a batch (`claims`, `summarize`): per claim the median with a bootstrap interval (seeds,
+then reproductions within a seed), the fraction holding with its Wilson interval, and a
+verdict: "holds" when the median's interval lies above 1, "fails" below, "undecided"
+otherwise ("too few" under `MIN_REPRODUCTIONS`).
 """
 
 import math

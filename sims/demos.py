@@ -1,33 +1,29 @@
 """Kinesthetic demonstrations of the cooperative transport (Section VI-A), simulated.
 
-What a demonstration is: the arm runs in teaching mode -- gravity compensation of the arm
-and of its share of the object (`tau_g` of Eq. (2), `sims.payload`), a little joint friction
-`-c qd`, and, for arms with the DOF, the end-effector's orientation held by the controller
-(Section VI-A: the orientation is fixed, until the object is lifted, `sims.control`; Eq. (2) with u = 0) -- and a simulated TEACHER
-guides it by hand: a force on the last link at the end-effector point,
-`F_t = K_t (x_plan - x) + D_t (xd_plan - xd)`.
-Meanwhile the PARTNER (`sims.human`, model (a)) carries the object's other end. The
-teacher's plan has five phases, times as fractions of the duration:
-  1. approach (0 -> ~0.22): from a pre-grasp point 10 % of the reach behind and above the
-     start, expressed in the START frame (`x^S + R^S o_approach`), to `x^S` (minimum jerk);
-  2. grasp (~0.25): the partner takes the handle (the force ramps in);
-  3. carry (~0.30 -> ~0.70): a bell-shaped path from `x^S` to `x^T` raised in z by a
-     per-demonstration height (uniform in `height`, fraction of the reach);
-  4. release (~0.78): the partner lets go (the force ramps out);
-  5. retreat (~0.85 -> ~0.98): away from `x^T` along a direction in the TARGET frame, once
-     the object is released (the robot lets go, then moves away: the retreat never starts
-     before the release, whatever the jitter).
-Phase times are jittered per demonstration; the partner's plan has its own timing lag and
-height error, which is what the sensed force records. The object is lifted at the grasp and
-set down at the release (`sims.payload`); the recorded force is the payload-compensated wrist
-force the learned controller feeds back (`sims.sensing`: 0 before the grasp and after the
-release). So the demonstrations agree in frame S while approaching, in frame T at release
-and retreat, and vary in height along the carry (the paper's Fig. 3).
+Teaching mode: the arm runs Eq. (2) with u = 0 -- gravity compensation of the arm and of its
+share of the object (`tau_g`, `sims.payload`), a little joint friction `-c qd` and, for arms
+with the DOF, the end-effector's orientation held (`sims.control`; the hold fades out while
+the object is carried). A simulated TEACHER guides it by a force on the last link at the
+end-effector point, `F_t = K_t (x_plan - x) + D_t (xd_plan - xd)`, while the PARTNER
+(`sims.human`, model (a)) carries the object's other end.
 
-Recorded at `n_samples` instants: `xi = [t, x, xd, f]` (D = 10), x the `ee` position.
+The teacher's plan, times as fractions of the duration, jittered per demonstration:
+  1. approach (0 -> ~0.22): minimum jerk to `x^S` from a pre-grasp point 10 % of the reach
+     behind and above it, fixed in the START frame (`x^S + R^S o_approach`);
+  2. grasp (~0.25): the partner takes the handle (the force ramps in); the object is lifted;
+  3. carry (~0.30 -> ~0.70): a bell-shaped path `x^S -> x^T` raised in z by a
+     per-demonstration height (uniform in `height`, a fraction of the reach);
+  4. release (~0.78): the partner lets go (the force ramps out); the object is set down;
+  5. retreat (~0.85 -> ~0.98): away from `x^T` along a direction fixed in the TARGET frame,
+     never before the release.
+The partner's plan has its own timing lag and height error, which the sensed force records;
+the recorded force is the payload-compensated wrist force the learned controller feeds back
+(`sims.sensing`: 0 before the grasp and after the release). So the demonstrations agree in
+frame S while approaching, in frame T at release and retreat, and vary in height along the
+carry (Fig. 3).
 
-The teacher's sources of variability are `Variability`'s fields, each in physical units and
-chosen from the task as Section VI-A describes it (docs/teacher.md: what each is and why).
+Recorded at `n_samples` instants: `xi = [t, x, xd, f]` (D = 10), x the `ee` position. The
+sources of variability are `Variability`'s fields, in physical units (docs/teacher.md).
 """
 
 import functools

@@ -3,31 +3,26 @@
 Solves `A^T S + S A - S G S + Q = 0`, `G = B R^{-1} B^T`, for the stabilizing S (`A - G S`
 Hurwitz), from products, LU and QR solves only: batched on a GPU, implicit gradients.
 
-Method (why this one):
+Method:
   1. Matrix sign function of the Hamiltonian `H = [[A, -G], [-Q, -A^T]]` by Newton's
-     iteration `Z <- (c Z + (c Z)^{-1}) / 2` with determinant scaling
-     `c = |det Z|^{-1/(2n)}` (Byers 1987). It needs only an LU factorization per step,
-     converges globally and quadratically (6-10 steps for Eq. (16) with Q up to 1e8), and
-     after each step the Hamiltonian structure is restored (`J Z` symmetrized), which keeps
-     the iterate on the right manifold. S is read off the stable invariant subspace,
+     iteration `Z <- (c Z + (c Z)^{-1}) / 2`, determinant scaling `c = |det Z|^{-1/(2n)}`
+     (Byers 1987): one LU per step, globally and quadratically convergent (6-10 steps for
+     Eq. (16) with Q up to 1e8); after each step the Hamiltonian structure is restored (`J Z`
+     symmetrized). S is read off the stable invariant subspace,
      `[W12; W22 + I] S = -[W11 + I; W21]`, by a QR least-squares solve.
-  2. `refine` Newton-Kleinman steps (Kleinman 1968) polish S to the accuracy of the residual:
-     each solves the Lyapunov equation `A_c^T E + E A_c = -F(S)`, `A_c = A - G S`, by the sign
-     function of `A_c` (Roberts 1971), which converges to `-I` exactly when `A_c` is Hurwitz:
-     the stabilizing-solution check comes for free.
+  2. `refine` Newton-Kleinman steps (Kleinman 1968): each solves the Lyapunov equation
+     `A_c^T E + E A_c = -F(S)`, `A_c = A - G S`, by the sign function of `A_c` (Roberts 1971),
+     which converges to `-I` exactly when `A_c` is Hurwitz: the stabilizing-solution check.
   No eigenvectors (Schur / Laub): JAX has no gradients for non-symmetric eigenvectors and
-  the GPU `eig` is inaccurate in float32. Every matmul uses `Precision.HIGHEST`; iteration
+  the GPU `eig` is inaccurate in float32. Every matmul is `Precision.HIGHEST`; iteration
   counts are static budgets (a vmapped batch runs until its slowest element converged).
+  Accuracy against scipy's `solve_continuous_are`: tests/test_care.py.
 
-Accuracy against scipy's `solve_continuous_are`: tests/test_care.py (float64 to ~1e-11,
-float32 to 2e-5 at cond(Q) <= 1e4 and 1e-3 at 1e8); figures in benchmarks/RESULTS.md.
-
-Gradients: `jax.custom_vjp`. At the solution, `dS` solves `A_c^T dS + dS A_c = -dF_theta`, so
-the cotangent of the inputs is the vjp of `F(S, theta)` with respect to theta at the adjoint
-`Lambda` of the Lyapunov equation `A_c Lambda + Lambda A_c^T + Sbar = 0` (solved by the same
-sign iteration). Iterations are not unrolled. Gradients flow through S only (not through the
-residual / flags of the result variant). Reverse mode only (`jax.grad`, `jax.vjp`, under
-`vmap` too); forward mode (`jax.jvp`, `jacfwd`) is not defined for a custom_vjp.
+Gradients (`jax.custom_vjp`, reverse mode only, under `vmap` too): at the solution `dS`
+solves `A_c^T dS + dS A_c = -dF_theta`, so the inputs' cotangent is the vjp of `F(S, theta)`
+in theta at the adjoint `Lambda` of `A_c Lambda + Lambda A_c^T + Sbar = 0` (the same sign
+iteration). Iterations are not unrolled; gradients flow through S only (not the residual or
+flags of the result variant); forward mode (`jax.jvp`, `jacfwd`) is not defined.
 """
 
 import functools
