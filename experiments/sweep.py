@@ -128,36 +128,54 @@ def push_of(config: Config, times: np.ndarray, n_rollouts: int) -> Push:
               first, last)
 
 
+class Inputs(NamedTuple):
+  """The sweep program's argument: the points of one call and what every point shares.
+
+  Attributes:
+    models: the TP-GMMs, nK leading (one per distinct K). k_index: (G,) each point's index
+    into them. cost: (G, 6, 6) each point's R. origins, rotations: (B, 2, 3), (B, 2, 3, 3)
+    the frame sets. humans: partners, (nK, B) leading (each K's follow its own reference).
+    keys: (B, 2) the rollouts' noise keys.
+  """
+
+  models: tg.TPGMM
+  k_index: jax.Array
+  cost: jax.Array
+  origins: jax.Array
+  rotations: jax.Array
+  humans: object
+  keys: jax.Array
+
+
 def make_program(ev: Evaluator, push: Push, *, n_devices: int, chunk_size: int | None,
                  fast_compile: bool = False):
   """The rollouts of a sweep as one jitted function over one batch of lanes.
 
-  `program(models, k_index, cost, origins, rotations, humans, keys)`: models (nK leading);
-  k_index (G,); cost (G, 6, 6); origins (B, 2, 3), rotations (B, 2, 3, 3); humans
-  (nK, B leading: each K's partners follow its own reference); keys (B, 2). The lanes are
-  the G x B (point, rollout) pairs, then per point and pushed axis the first `push.n`
-  rollouts again with the pulse (same frames, partner and key). Returns (figures dict of
-  (G, B) arrays (felt_mass (G, B, 3)), deviations (G, A, n) m: the largest of pushed minus
-  unpushed position along the push over the read window; NaN where either went unstable).
+  `program(inputs: Inputs)`. The lanes are the G x B (point, rollout) pairs, then per point
+  and pushed axis the first `push.n` rollouts again with the pulse (same frames, partner and
+  key). Returns (figures dict of (G, B) arrays (felt_mass (G, B, 3)), deviations (G, A, n) m:
+  the largest of pushed minus unpushed position along the push over the read window; NaN
+  where either went unstable).
   """
   mesh = sharding.batch_mesh(n_devices)
 
-  def element(g, i, axis, models, k_index, cost, origins, rotations, humans, keys):
+  def element(g, i, axis, inp: Inputs):
     TRACES["element"] += 1
-    pick = lambda tree: jax.tree.map(lambda a: a[k_index[g]], tree)  # noqa: E731
-    human = jax.tree.map(lambda a: a[i], pick(humans))
+    pick = lambda tree: jax.tree.map(lambda a: a[inp.k_index[g]], tree)  # noqa: E731
+    human = jax.tree.map(lambda a: a[i], pick(inp.humans))
     human = evaluation.pushed(human, jnp.maximum(axis, 1), push.start, push.end,
                               jnp.where(axis > 0, push.magnitude, 0.0))
-    return evaluation.rollout_figures(ev, pick(models), origins[i], rotations[i], cost[g],
-                                      human, keys[i], window=(push.first, push.last))
+    return evaluation.rollout_figures(ev, pick(inp.models), inp.origins[i], inp.rotations[i],
+                                      inp.cost[g], human, inp.keys[i],
+                                      window=(push.first, push.last))
 
-  batched = sharding.shard_vmap(element, mesh, (0, 0, 0) + (None,) * 7,
-                                chunk_size=chunk_size)
+  batched = sharding.shard_vmap(element, mesh, (0, 0, 0, None), chunk_size=chunk_size)
 
   @functools.partial(jax.jit, compiler_options=compiling.compiler_options(fast_compile))
-  def program(models, k_index, cost, origins, rotations, humans, keys):
+  def program(inputs: Inputs):
     TRACES["program"] += 1
-    n_grid, n_roll, n_axes = cost.shape[0], origins.shape[0], len(push.axes)
+    cost = inputs.cost
+    n_grid, n_roll, n_axes = cost.shape[0], inputs.origins.shape[0], len(push.axes)
     lanes = [(i, 0) for i in range(n_roll)]
     lanes += [(j, a) for a in push.axes for j in range(push.n)]
     lanes = np.array(lanes, int)
@@ -165,7 +183,7 @@ def make_program(ev: Evaluator, push: Push, *, n_devices: int, chunk_size: int |
     g = jnp.repeat(jnp.arange(n_grid), n_lanes)
     i = jnp.tile(jnp.asarray(lanes[:, 0]), n_grid)
     axis = jnp.tile(jnp.asarray(lanes[:, 1]), n_grid)
-    out = batched(g, i, axis, models, k_index, cost, origins, rotations, humans, keys)
+    out = batched(g, i, axis, inputs)
     out = jax.tree.map(lambda a: a.reshape((n_grid, n_lanes) + a.shape[1:]), out)
     window = out.pop("window")  # (G, lanes, W, 3)
     main = jax.tree.map(lambda a: a[:, :n_roll], out)
@@ -210,11 +228,11 @@ def clear_programs() -> None:
   _COMPILED.clear()
 
 
-def compile_once(program, args):
-  """`program.lower(*args).compile()`, memoized per program and argument shapes/dtypes (the
+def compile_once(program, inputs: Inputs):
+  """`program.lower(inputs).compile()`, memoized per program and argument shapes/dtypes (the
   compile time is measured apart from the run, and paid once per process)."""
-  sig = str(jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype), args))
-  return _COMPILED.get((program, sig), lambda: program.lower(*args).compile())
+  sig = str(jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype), inputs))
+  return _COMPILED.get((program, sig), lambda: program.lower(inputs).compile())
 
 
 def points_per_call(n_points: int, lanes_per_point: int, chunk_size: int,
@@ -284,17 +302,18 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   n_calls = -(-len(grid.r) // size)
   index = np.minimum(np.arange(n_calls * size), len(grid.r) - 1)
   k_index, cost = jnp.asarray(grid.k_index[index]), f(grid.cost[index])
-  shared = (f(origins), f(rotations), humans, keys)
-  args = lambda lo, hi: (models, k_index[lo:hi], cost[lo:hi]) + shared  # noqa: E731
+  inputs = Inputs(models=models, k_index=k_index, cost=cost, origins=f(origins),
+                  rotations=f(rotations), humans=humans, keys=keys)
+  chunk = lambda lo, hi: inputs._replace(k_index=k_index[lo:hi], cost=cost[lo:hi])  # noqa: E731
   with progress.stage(f"compile ({n_total} rollouts, {n_pushed} pushed; {size} points a call)"):
     t0 = time.perf_counter()
-    compiled = compile_once(program, args(0, size))
+    compiled = compile_once(program, chunk(0, size))
     compile_s = time.perf_counter() - t0
   t0 = time.perf_counter()
   parts = []
   for lo, hi in progress.chunks(f"sweep on {n_devices} device(s) (grid points)",
                                 n_calls * size, size):
-    parts.append(jax.device_get(compiled(*args(lo, hi))))
+    parts.append(jax.device_get(compiled(chunk(lo, hi))))
   run_s = time.perf_counter() - t0
   out = jax.tree.map(lambda *xs: np.concatenate(xs)[:len(grid.r)], *[p[0] for p in parts])
   dev = np.concatenate([p[1] for p in parts])[:len(grid.r)]

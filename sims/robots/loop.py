@@ -331,13 +331,13 @@ def rollout(robot, env, gains: ImpedanceGains, task, human: human_lib.HumanParam
     last, (rec, orec) = jax.lax.scan(online_step, OnlineCarry(carry0, online.init(), zeta0),
                                      xs)
     last = last.inner
-    traj = Trajectory(jnp.arange(n_steps, dtype=dtype) * env.control_dt, *rec)
+    traj = Trajectory(jnp.arange(n_steps, dtype=dtype) * env.control_dt, **rec._asdict())
     target = human_lib.moved_target(human, task.target_pos, human.release_time)
     return RolloutResult(traj, metrics(env, traj, orec.gains.reference, target,
                                        human.release_time, last.sums, ik_err, last.ok), orec)
   xs = (gains, jnp.arange(n_steps), jax.random.split(key, n_steps))
   last, rec = jax.lax.scan(control_step, carry0, xs)
-  traj = Trajectory(jnp.arange(n_steps, dtype=dtype) * env.control_dt, *rec)
+  traj = Trajectory(jnp.arange(n_steps, dtype=dtype) * env.control_dt, **rec._asdict())
   target = human_lib.moved_target(human, task.target_pos, human.release_time)
   return RolloutResult(traj, metrics(env, traj, gains.reference, target,
                                      human.release_time, last.sums, ik_err, last.ok))
