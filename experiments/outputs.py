@@ -26,7 +26,8 @@ from pathlib import Path
 from experiments.config import ConfigError
 
 FIGURES = ("fig3_frames.png", "fig4_reference.png", "fig5_reproductions.png", "fig6_gains.png",
-           "fig7_perturbations.png")  # experiments.figures writes these (and only these)
+           "fig7_perturbations.png", "heldout.png",
+           "tradeoff.png")  # experiments.figures writes these (and only these)
 # What a run may write into its folder (and so what a reused folder is cleaned of).
 OUTPUT_FILES = ("config.toml", "metrics.json", "recording.rrd", "demos.npz", "model.npz",
                 "sweep.csv") + FIGURES

@@ -443,7 +443,7 @@ def test_clean_up_deletes_only_this_tools_figures(tmp_path):
   """The names `outputs.FIGURES` cleans are exactly those `experiments.figures` writes."""
   import re
   source = (Path(config_lib.__file__).parent / "figures.py").read_text()
-  assert sorted(set(re.findall(r'"(fig\d_\w+\.png)"', source))) == sorted(outputs.FIGURES)
+  assert sorted(set(re.findall(r'"(\w+\.png)"', source))) == sorted(outputs.FIGURES)
   out = tmp_path / "out"
   out.mkdir()
   for name in ("fig6_gains.png", "fig8_mine.png", "figure.png", "fig3_frames.png.bak"):
