@@ -70,6 +70,8 @@ for stage in "$@"; do
     tune_cb) cmd="env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL python3 benchmarks/bench_tune.py --steps 3 ${TUNE_ARGS:-}" ;;
     tune_run) limit="${STAGE_TIMEOUT:-560}"  # the shipped tune (TUNE_RUN_ARGS: --set k=v ...)
              cmd="python3 benchmarks/bench_sweep.py --stage tune ${TUNE_RUN_ARGS:-}" ;;
+    phase)   limit="${STAGE_TIMEOUT:-450}"  # issue 22 on the WAM: time vs hsmm, tempo 1/slow/fast/moved target
+             cmd="python3 -m experiments.phase_study paper --out $out/phase --frames ${PHASE_FRAMES:-8} --set record.enabled=false ${PHASE_ARGS:-}" ;;
     tests)   limit="${STAGE_TIMEOUT:-570}"
              cmd="python3 benchmarks/gpu_tests.py --out $out --timeout $((limit - 30)) ${TESTS_ARGS:-}" ;;
     *) echo "unknown stage $stage"; continue ;;

@@ -121,14 +121,23 @@ class ControlConfig:
                                 lo=0.0, lo_open=True)
   phase: str = opt("time", "what drives the reproduction: time (GMR on t, the paper) | hsmm "
                    "(each control step's reference and gains from the TP-HSMM forward "
-                   "variable updated on the sensed x, xd, f; experiments.phase, docs/hsmm.md)",
+                   "variable updated on the sensed x, xd, f; experiments.phase_study, docs/hsmm.md)",
                    choices=("time", "hsmm"))
-  hsmm_beta: float = opt(0.1, "hsmm: temper of the observation term (0-1]: consecutive "
-                         "control steps are correlated, 1 counts each as independent",
-                         lo=0.0, lo_open=True, hi=1.0)
+  hsmm_beta: float = opt(0.0, "hsmm: temper of the observation term [0-1] (0: none, the "
+                         "phase follows the partner's force alone; the robot's own x, xd "
+                         "confirm whatever phase it tracks): 1 counts each control step as "
+                         "independent", lo=0.0, hi=1.0)
   hsmm_bandwidth: float = opt(3.0, "hsmm: bandwidth of the phase filter (1/s): how fast the "
-                              "reference's phase follows the forward variable's", lo=0.0,
+                              "phase follows the partner's lead the force implies", lo=0.0,
                               lo_open=True)
+  hsmm_partner_stiffness: float = opt(300.0, "hsmm: N/m, the partner's arm stiffness the "
+                                      "robot reads the partner's lead with (a lead of delta s "
+                                      "pulls with stiffness x speed x delta)", lo=0.0,
+                                      lo_open=True)
+  hsmm_v0: float = opt(0.1, "hsmm: m/s, the path speed below which a force implies little "
+                       "lead (at rest a pull says nothing of timing)", lo=0.0, lo_open=True)
+  hsmm_window: float = opt(0.5, "hsmm: s, half-width of the path's chord the partner's lead "
+                           "is read along", lo=0.0, lo_open=True)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -211,6 +211,51 @@ def test_gradient_matches_finite_differences(random_run):
   np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-8)
 
 
+def _warped_run(model, log_obs, advances, d_max):
+  def body(carry, x):
+    s, clock = carry
+    obs, a = x
+    clock = jnp.concatenate([a[None], clock[:-1] + a])
+    s = hsmm.warped_forward_step(model, s, clock, a, obs)
+    return (s, clock), (s.h, s.alpha)
+
+  init = (hsmm.init_forward(model, d_max), jnp.zeros(d_max, advances.dtype))
+  return jax.lax.scan(body, init, (log_obs, advances))
+
+
+def test_warped_step_at_unit_rate_is_the_forward_step(random_run):
+  """A clock advancing one demonstration step per step is the plain forward variable."""
+  model, log_obs, _, d_max = random_run
+  model = model._replace(duration_slope=jnp.zeros_like(model.duration_slope))
+  want = filter_jit(model, hsmm.init_forward(model, d_max), jnp.asarray(log_obs), None)
+  (final, _), (h, alpha) = _warped_run(model, jnp.asarray(log_obs),
+                                       jnp.ones(log_obs.shape[0]), d_max)
+  np.testing.assert_allclose(h, want.h, rtol=0, atol=1e-12)
+  np.testing.assert_allclose(alpha, want.alpha, rtol=0, atol=1e-12)
+  np.testing.assert_allclose(final.log_likelihood, want.state.log_likelihood, atol=1e-10)
+
+
+def test_warped_step_gradient_in_the_clock_matches_finite_differences(random_run):
+  """d/d(advance_t) of a weighted sum of h and alpha over 12 observed steps at rates 0.4-1.6."""
+  model, log_obs, _, d_max = random_run
+  t = 12
+  rng = np.random.default_rng(4)
+  w = rng.normal(size=(2, t, 4))
+  adv0 = jnp.asarray(rng.uniform(0.4, 1.6, t))
+
+  def loss(adv):
+    (final, _), (h, alpha) = _warped_run(model, jnp.asarray(log_obs[:t]), adv, d_max)
+    return jnp.sum(w[0] * h) + jnp.sum(w[1] * alpha) + 0.1 * final.log_likelihood
+
+  _, g = jax.jit(jax.value_and_grad(loss))(adv0)
+  f = jax.jit(loss)
+  eps = 1e-6
+  fd = np.array([(f(adv0.at[i].add(eps)) - f(adv0.at[i].add(-eps))) / (2 * eps)
+                 for i in range(t)])
+  assert np.all(np.isfinite(g)) and np.abs(fd).max() > 1e-3
+  np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7)
+
+
 def test_float32_long_run_is_finite_and_close_to_float64():
   """K = 7, d_max = 300, 2,000 observed steps: float32 stays normalized and near the numpy
   float64 recursion."""

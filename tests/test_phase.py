@@ -17,7 +17,7 @@ from sims import phase as sims_phase
 from sims.robots import loop, planar
 from tpgmm_jax import online
 from tpgmm_jax.frames import task_frames
-from tpgmm_jax.hsmm import TPHSMM, init_forward, _forward_step
+from tpgmm_jax.hsmm import TPHSMM, _forward_step, init_forward, warped_forward_step
 
 F64 = jnp.float64
 
@@ -68,24 +68,64 @@ def planar_model():
   return demos, X, model, o, r
 
 
-def test_phase_reference_is_gmr_on_time_at_the_phase(planar_model):
+def _planar_phase_model(model, a, b, b_shift, times, dt=0.01):
+  """A PhaseModel of the planar TP-GMM for frames (P, 7, 7), (P, 7) moving by b_shift at
+  2 s over 0.5 s, its path the smooth time-driven reference on `times`."""
+  k = model.means.shape[0]
+  hs = TPHSMM(model, jnp.full(k, 1.0 / k, F64), jnp.full((k, k), 1.0 / k, F64),
+              jnp.full(k, 10.0, F64), jnp.zeros(k, F64), jnp.ones(k, F64))
+  ref = tg.time_reference(tg.product(model, a, b), times, dt, "smooth", (4e-6, 1e-2))
+  return online.PhaseModel(hs, a, b, b_shift, 2.0, 0.5, online.state_onsets(hs, dt),
+                           0.5, jnp.eye(4, dtype=F64), 0.0, dt, 3.0,
+                           2.0, 300.0, 0.05, times[-1], online.path_from_reference(ref)), ref
+
+
+def test_phase_reference_reads_the_time_path_and_moves_with_the_frames(planar_model):
   _, _, model, o, r = planar_model
   a, b = task_frames(o[0], r[0])
-  gmm = tg.product(model, a, b)
-  tau = jnp.asarray(1.7, F64)
-  mean, cov = tg.gmr_trajectory(gmm, tau[None])
-  state, rate, c = online.phase_reference(gmm, tau, jnp.asarray(0.6, F64))
-  np.testing.assert_allclose(state[:2], mean[0, :2], atol=1e-12)
-  np.testing.assert_allclose(state[2:4], 0.6 * mean[0, 2:4], atol=1e-12)
-  np.testing.assert_allclose(state[4:], mean[0, 4:], atol=1e-12)
-  np.testing.assert_allclose(c, cov[0], atol=1e-12)
-  # the rate: xdbar itself in the position rows, rho^2 / rho times GMR's t-derivative
-  eps = 1e-6
-  dm = (tg.gmr_trajectory(gmm, (tau + eps)[None])[0] - tg.gmr_trajectory(
-      gmm, (tau - eps)[None])[0])[0] / (2 * eps)
-  np.testing.assert_allclose(rate[:2], state[2:4], atol=1e-12)
-  np.testing.assert_allclose(rate[2:4], 0.36 * dm[2:4], rtol=1e-6, atol=1e-8)
-  np.testing.assert_allclose(rate[4:], 0.6 * dm[4:], rtol=1e-6, atol=1e-8)
+  times = jnp.arange(0, 401, dtype=F64) * 0.01
+  shift = jnp.zeros_like(b).at[1, 1:3].set(jnp.asarray([0.05, -0.03], F64))
+  pm, ref = _planar_phase_model(model, a, b, shift, times)
+  # frames at rest, tau on a control time: the time-driven reference, velocity x rate
+  tau, rate = jnp.asarray(1.7, F64), jnp.asarray(0.6, F64)
+  state, rrate, cov = online.phase_reference(pm, tau, rate, jnp.asarray(1.0, F64))
+  i = 170
+  np.testing.assert_allclose(state[:2], ref.state[i, :2], atol=1e-12)
+  np.testing.assert_allclose(state[2:4], 0.6 * ref.state[i, 2:4], atol=1e-12)
+  np.testing.assert_allclose(state[4:], ref.state[i, 4:], atol=1e-12)
+  np.testing.assert_allclose(rrate[:2], state[2:4], atol=1e-12)
+  np.testing.assert_allclose(rrate[2:4], 0.36 * ref.rate[i, 2:4], atol=1e-12)
+  np.testing.assert_allclose(cov, ref.covariance[i], atol=1e-12)
+  # mid-move: the rates are the total derivatives along (tau + rate s, t + s)
+  t = jnp.asarray(2.2, F64)
+  ref_at = lambda s: online.phase_reference(pm, tau + rate * s, rate, t + s)[0]  # noqa: E731
+  state, rrate, _ = online.phase_reference(pm, tau, rate, t)
+  eps = 1e-5
+  fd = (ref_at(eps) - ref_at(-eps)) / (2 * eps)
+  np.testing.assert_allclose(rrate[:2], state[2:4], atol=1e-12)
+  np.testing.assert_allclose(state[2:4], fd[:2], rtol=1e-5, atol=1e-7)
+  np.testing.assert_allclose(rrate[2:4], fd[2:4], rtol=1e-4, atol=1e-6)
+  np.testing.assert_allclose(rrate[4:], fd[4:], rtol=1e-5, atol=1e-6)
+  # after the move: the position is the path plus GMR's move with the target frame
+  t = jnp.asarray(3.0, F64)
+  state = online.phase_reference(pm, tau, rate, t)[0]
+  moved = tg.gmr_trajectory(tg.product(model, a, b + shift), tau[None])[0][0, :2]
+  still = tg.gmr_trajectory(tg.product(model, a, b), tau[None])[0][0, :2]
+  np.testing.assert_allclose(state[:2], ref.state[i, :2] + moved - still, atol=1e-12)
+  assert float(jnp.linalg.norm(moved - still)) > 0.01
+
+
+def test_path_chord_is_the_mean_velocity_around_the_phase(planar_model):
+  _, _, model, o, r = planar_model
+  a, b = task_frames(o[0], r[0])
+  times = jnp.arange(0, 401, dtype=F64) * 0.01
+  pm, ref = _planar_phase_model(model, a, b, jnp.zeros_like(b), times)
+  x = ref.state[:, :2]
+  np.testing.assert_allclose(online.path_chord(pm, jnp.asarray(2.0, F64)),
+                             (x[250] - x[150]) / 1.0, atol=1e-12)
+  # clipped to the demonstrations' times at the ends
+  np.testing.assert_allclose(online.path_chord(pm, jnp.asarray(0.2, F64)),
+                             (x[70] - x[0]) / 0.7, atol=1e-12)
 
 
 def test_step_gains_equal_the_trajectory_gains_row(planar_model):
@@ -116,8 +156,8 @@ def test_moving_reference_with_fixed_frames_is_the_time_reference(planar_model):
     np.testing.assert_allclose(g, w, atol=1e-9)
 
 
-def test_forward_phase_without_observations_runs_at_the_durations_clock():
-  # a left-right chain of durations 30, 50, 40 steps (std 2), onsets at their cumulative sums
+def _chain():
+  """A left-right chain of durations 30, 50, 40 steps (std 2) and its PhaseModel (dt 0.01 s)."""
   k, dt = 3, 0.01
   means = jnp.zeros((k, 1, 7), F64).at[:, 0, 0].set(jnp.asarray([0.15, 0.55, 1.0]))
   gmm = tg.TPGMM(jnp.full(k, 1 / k, F64), means, jnp.tile(jnp.eye(7, dtype=F64), (k, 1, 1, 1)))
@@ -126,15 +166,74 @@ def test_forward_phase_without_observations_runs_at_the_durations_clock():
               jnp.zeros(k, F64), jnp.full(k, 2.0, F64))
   pm = online.PhaseModel(hs, jnp.tile(jnp.eye(7, dtype=F64), (1, 1, 1)), jnp.zeros((1, 7), F64),
                          jnp.zeros((1, 7), F64), 0.0, 0.0, online.state_onsets(hs, dt),
-                         jnp.ones(2, F64), jnp.eye(4, dtype=F64), 1.0, dt, 3.0, 2.0)
+                         0.5, jnp.eye(4, dtype=F64), 0.0, dt, 3.0, 2.0, 300.0, 0.05, 10.0,
+                         jnp.zeros((1001, 3, 2), F64))
+  return hs, pm
+
+
+def _run_clock(hs, pm, advances, d_max=240):
+  s, clock, taus = init_forward(hs, d_max), jnp.zeros(d_max, F64), []
+  for a in advances:
+    clock = jnp.concatenate([jnp.asarray([a], F64), clock[:-1] + a])
+    s = warped_forward_step(hs, s, clock, a)
+    taus.append(float(online.forward_phase(pm, s, clock)[0]))
+  return s, np.asarray(taus)
+
+
+def test_forward_phase_without_observations_runs_at_the_durations_clock():
+  hs, pm = _chain()
   np.testing.assert_allclose(pm.onset, [0.0, 0.3, 0.8], atol=1e-12)
-  s = init_forward(hs, 120)
-  for step in range(1, 101):
-    s = _forward_step(hs, s, None, None)
-    tau, _ = online.forward_phase(pm, s, None)
-    # mid-segment the phase is the clock (the age distribution is sharp there)
-    if step in (10, 20, 45, 60, 95):
-      np.testing.assert_allclose(float(tau), step * dt, atol=0.015)
+  # mid-segment the phase is the clock (the age distribution is sharp there); a clock at half
+  # rate stretches every state (the phase at half the time), a stopped one holds it
+  _, tau = _run_clock(hs, pm, [1.0] * 100)
+  for step in (10, 20, 45, 60, 95):
+    np.testing.assert_allclose(tau[step - 1], step * pm.dt, atol=0.015)
+  _, tau = _run_clock(hs, pm, [0.5] * 180)
+  for step in (20, 40, 90, 120, 170):
+    np.testing.assert_allclose(tau[step - 1], 0.5 * step * pm.dt, atol=0.015)
+  s, tau = _run_clock(hs, pm, [1.0] * 45 + [0.0] * 60 + [1.0] * 10)
+  np.testing.assert_allclose(tau[44:105], tau[44], atol=1e-9)
+  np.testing.assert_allclose(tau[-1], 0.55, atol=0.015)
+  assert np.all(np.diff(tau) >= -1e-9)  # the phase never runs back
+
+
+def test_partner_lead_reads_a_lead_from_the_force_and_the_filter_locks_on_a_tempo():
+  _, pm = _chain()
+  ps = online.PhaseState(None, None, jnp.asarray(1.0, F64), jnp.asarray(1.0, F64),
+                         jnp.asarray([0.2, 0.0], F64), jnp.asarray([2.0, -1.0], F64))
+  # a partner 0.1 s ahead on a path moving at 0.2 m/s along x pulls 300 * 0.02 N beyond the
+  # reference's force; a pull across the path says nothing of timing
+  u, delta = online.partner_lead(pm, ps, jnp.asarray([8.0, 2.0], F64))
+  np.testing.assert_allclose(u, 6.0, atol=1e-12)
+  np.testing.assert_allclose(delta, 0.1 * 0.04 / (0.04 + 0.0025), rtol=1e-12)
+  np.testing.assert_allclose(online.partner_lead(pm, ps, jnp.asarray([2.0, 5.0], F64))[1], 0.0,
+                             atol=1e-15)
+  # the filter on a partner at tempo 0.7 on a path that moves (w = 1): the lead (partner -
+  # phase) fed back settles the rate on 0.7 with no steady lead
+  def locked(pm, ps):
+    tau, rho, p = 0.0, 1.0, 0.0
+    for _ in range(1000):
+      p += 0.7 * pm.dt
+      lead = p - tau
+      adv, rho_new = online.phase_filter(pm, ps._replace(rho=jnp.asarray(rho, F64)),
+                                         jnp.asarray(lead, F64))
+      tau, rho = tau + float(adv), float(rho_new)
+    return rho, lead
+
+  rho, lead = locked(pm._replace(v0=0.0), ps)
+  np.testing.assert_allclose(rho, 0.7, atol=1e-3)
+  np.testing.assert_allclose(lead, 0.0, atol=1e-4)
+  # at w = 0.2 the rate is pulled towards 1 and the phase trails by the lead that balances it
+  # (rate constant: w omega delta = -(1 - w)(1 - rho); advance = rho + 2 omega delta = 0.7)
+  rho, lead = locked(pm._replace(v0=0.4), ps)
+  w, om = 0.04 / 0.2, 3.0
+  want = -0.3 * (1 - w) / (om * (2 - w))
+  np.testing.assert_allclose(lead, want, rtol=1e-3)
+  np.testing.assert_allclose(rho, 0.7 - 2 * om * want, rtol=1e-3)
+  # where the path rests (v = 0) a force leaves the rate to return to 1
+  rest = ps._replace(v=jnp.zeros(2, F64), rho=jnp.asarray(0.5, F64))
+  adv, rho = online.phase_filter(pm, rest, jnp.asarray(0.0, F64))
+  np.testing.assert_allclose(rho, 0.5 + 3.0 * 0.01 * 0.5, rtol=1e-12)
 
 
 class _Replay:
@@ -192,8 +291,10 @@ def test_hsmm_rollout_on_the_planar_robot_follows_a_slow_partner(planar_model):
   hum = human_lib.with_tempo(hum, jnp.asarray([0.7, 0.7], F64))
   tasks = sims.Task(o[:, 0], r[:, 0], o[:, 1], r[:, 1])
   keys = jax.random.split(jax.random.PRNGKey(2), 2)
+  path = jax.vmap(online.path_from_reference)(jax.vmap(lambda a1, b1: tg.time_reference(
+      tg.product(model, a1, b1), jnp.asarray(times), dt, "smooth", (4e-6, 1e-2)))(a, b))
   on = phase_lib.online(cfg, hs, np.asarray(a), np.asarray(b), np.zeros(np.shape(b)), cost,
-                        times, F64)
+                        times, F64, path)
   res_t = sims.rollout_batch(env, g, tasks, hum, keys, compiler_options=sims.FAST_COMPILE)
   res_h = sims_phase.rollout_batch(env, g, tasks, hum, keys, on,
                                    compiler_options=sims.FAST_COMPILE)
@@ -214,8 +315,11 @@ class _Control:
   coupling: str = "passive"
   force_gain_bound: float = 0.9
   feedforward: bool = True
-  hsmm_beta: float = 0.1
+  hsmm_beta: float = 0.0
   hsmm_bandwidth: float = 3.0
+  hsmm_partner_stiffness: float = 300.0
+  hsmm_v0: float = 0.05
+  hsmm_window: float = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -230,3 +334,26 @@ class _Rollout:
 class _Cfg:
   control: _Control = _Control()
   rollout: _Rollout = _Rollout()
+
+
+@pytest.mark.slow  # about 65 s on the 2-core VM; `python -m pytest -m slow` runs it
+def test_phase_study_runs_both_modes_on_the_same_frames_and_partners(tmp_path):
+  """`experiments.phase_study` end to end (arm3, quickstart config, 2 frame sets): both modes
+  finite, the moved target's partners re-aimed, the phase tracked within 0.5 s of the
+  partner's progress, the outputs written."""
+  import json
+
+  from experiments import config as config_lib
+  from experiments import phase_study
+  config, _ = config_lib.load("quickstart", ("rollout.robot=arm3", "record.enabled=false"))
+  conds = {k: phase_study.CONDITIONS[k] for k in ("tempo_1", "target_moved")}
+  out = phase_study.study(config, tmp_path, conds, n_frames=2)
+  for name in conds:
+    c = out["conditions"][name]
+    for mode in ("time", "hsmm"):
+      assert c[mode]["n_not_finite"] == 0 and c[mode]["n"] == 2
+      assert c[mode]["mean_placement_error"] < 0.03
+    assert max(c["per_rollout"]["phase_rms_s"]) < 0.5
+    assert max(c["per_rollout"]["time_phase_rms_s"]) == 0.0  # tempo 1: the clock is the truth
+  assert json.loads((tmp_path / "metrics.json").read_text())["config"]["n_frames"] == 2
+  assert (tmp_path / "phase.png").exists() and (tmp_path / "phase.npz").exists()

@@ -1,34 +1,17 @@
 """Task-parameterized hidden semi-Markov model: the forward variable with explicit durations.
 
-The TP-HSMM keeps the TP-GMM's components as emissions (one state per component, Section IV)
-and adds an initial distribution `pi`, a transition matrix `a` with zero diagonal and a Gaussian
-duration per state, in steps, whose mean may follow an observed scalar `u` (adaptive durations,
-Rozo et al. 2016, "Learning controllers for reactive and proactive behaviors in human-robot
-collaboration", ADHSMM):  `p_i(d | u) = N(d | a_i + b_i u, sigma_i^2)`, normalized over
-`d = 1..d_max` (static).
+States are the TP-GMM's components (Section IV) with an initial distribution `pi`, transitions
+`a` (zero diagonal; an absorbing state has `a_ii = 1`) and a Gaussian duration per state in
+steps, whose mean may follow an observed scalar u (adaptive durations, ADHSMM, Rozo et al.
+2016): `p_i(d | u) = N(d | a_i + b_i u, sigma_i^2)`, normalized over `d = 1..d_max` (static).
 
-The explicit-duration forward variable (Rozo et al. 2016; Tanwani & Calinon 2016; pbdlib-matlab
-demo_HSMM01) is
-
-  `alpha_{t,i} = sum_{d=1}^{d_max} sum_j alpha_{t-d,j} a_{j,i} p_i(d) prod_{s=t-d+1}^t N_i(xi_s)`,
-
-with the first segment entered from `pi` at t = 1: the probability that a segment of state i
-ends at t. It is computed by one step per t on an elapsed-duration buffer
-
-  `F_t(i, d) = e_{t-d}(i) prod_{s=t-d+1}^t N_i(xi_s)`,  `e_t(i) = sum_j alpha_{t,j} a_{j,i}`,
-
-(`F_t(i, 1) = e_{t-1}(i) N_i(xi_t)`, `F_t(i, d) = F_{t-1}(i, d-1) N_i(xi_t)`), from which
-
-  `alpha_{t,i} = sum_d F_t(i, d) p_i(d | u_t)`  (segment of i ends at t; Rozo's `h` once
-  normalized), and `h_{t,i} = sum_d F_t(i, d) P(D_i >= d | u_t)` = `P(s_t = i | xi_1..t)` once
-  normalized (the occupancy; Yu & Kobayashi 2006's filtered forward variable).
-
-The state-driven reproduction uses `h`. Every quantity is kept in log space and renormalized by
-`log sum_i h_{t,i}` each step (the one-step predictive likelihood), so nothing underflows; a
-zero probability is the finite `NEG` so that gradients stay finite. Without observations
-(`log_obs = None`, i.e. `N_i = 1`) the step is the duration-only prediction used for
-reproduction. With a time-varying `u` the current `p_i(. | u_t)` applies to every segment age,
-as in the ADHSMM (pbdlib-matlab demo_HSMM_adaptiveDuration01).
+One step per t on the elapsed-duration buffer `F_t(i, d) = e_{t-d}(i) prod_{s>t-d} N_i(xi_s)`,
+`e_t(i) = sum_j alpha_{t,j} a_{ji}`, gives the probability that a segment of i ends at t,
+`alpha_{t,i} = sum_d F_t(i, d) p_i(d | u_t)`, and the occupancy
+`h_{t,i} = sum_d F_t(i, d) P(D_i >= d | u_t)` (`P(s_t = i | xi_1..t)` once normalized; Yu &
+Kobayashi 2006). All in log space, renormalized each step; a zero probability is the finite
+`NEG` so that gradients stay finite. `log_obs = None` (`N_i = 1`) is the duration-only
+prediction of reproduction. Derivation and checks: docs/hsmm.md.
 """
 
 from collections.abc import Sequence
@@ -91,13 +74,8 @@ class ForwardState(NamedTuple):
 
 
 class FilterResult(NamedTuple):
-  """A run of `forward_filter`: the final state and the per-step forward variables.
-
-  Attributes:
-    state: `ForwardState` after the last step.
-    h: (T, K) occupancies `h_t`.
-    alpha: (T, K) normalized `alpha_t`.
-  """
+  """A run of `forward_filter`: state, the `ForwardState` after the last step; h (T, K) the
+  occupancies `h_t`; alpha (T, K) the normalized `alpha_t`."""
 
   state: ForwardState
   h: jax.Array
@@ -229,9 +207,15 @@ def _forward_step(model, state, log_obs, u):
   d_max = state.log_elapsed.shape[1]
   logp = _duration_log_probs(model, d_max, u)  # (K, d_max) log p_i(d | u_t)
   log_surv = jax.lax.cumlogsumexp(logp, axis=1, reverse=True)  # log P(D_i >= d | u_t)
+  return _step(model, state, log_obs, logp, log_surv)
+
+
+def _step(model, state, log_obs, log_ends, log_surv):
+  """The forward step given, per (state, segment age), the log-probabilities that the segment
+  ends at this step (`log_ends`) and that it lasts at least until this step (`log_surv`)."""
   shifted = jnp.concatenate([state.log_entry[:, None], state.log_elapsed[:, :-1]], axis=1)
   F = shifted if log_obs is None else shifted + jnp.asarray(log_obs, shifted.dtype)[:, None]
-  log_end = jax.nn.logsumexp(F + logp, axis=1)  # alpha_{t,i}
+  log_end = jax.nn.logsumexp(F + log_ends, axis=1)  # alpha_{t,i}
   log_occ = jax.nn.logsumexp(F + log_surv, axis=1)  # P(s_t = i, xi_1..t)
   z = jax.nn.logsumexp(log_occ)  # log p(xi_t | xi_1..t-1)
   log_end = log_end - z
@@ -240,6 +224,52 @@ def _forward_step(model, state, log_obs, u):
   return ForwardState(log_elapsed=jnp.maximum(F - z, NEG), log_entry=jnp.maximum(log_entry, NEG),
                       h=jnp.exp(log_occ - z), alpha=jax.nn.softmax(log_end),
                       log_likelihood=state.log_likelihood + z)
+
+
+def survival_at(log_surv: jax.Array, x: jax.Array) -> jax.Array:
+  """`P(D_i >= x)` at fractional elapsed durations x: the survival `exp(log_surv)` (K, d_max)
+  of d = 1..d_max interpolated linearly in probability (1 below d = 1, 0 from d_max + 1).
+
+  Args:
+    log_surv: (K, d_max) `log P(D_i >= d)`. x: (M,) elapsed durations, steps.
+
+  Returns:
+    (K, M) probabilities.
+  """
+  k, d_max = log_surv.shape
+  knots = jnp.concatenate([jnp.exp(log_surv), jnp.zeros((k, 1), log_surv.dtype)], axis=1)
+  pos = jnp.clip(x - 1.0, 0.0, float(d_max))
+  lo = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, d_max - 1)
+  w = pos - lo
+  return knots[:, lo] * (1.0 - w) + knots[:, lo + 1] * w
+
+
+def warped_forward_step(model: TPHSMM, state: ForwardState, clock: jax.Array, advance,
+                        log_obs=None) -> ForwardState:
+  """`forward_step` on a warped clock: the durations are read in the demonstrations' time.
+
+  A segment of age d (steps since it began, counting this one) has lasted `clock[d-1]` of the
+  demonstrations' steps; this step adds `advance` (the phase rate times one step; 1 every
+  step is `forward_step` without u). The occupancy uses `P(D_i >= clock_d)` and a segment
+  ends at this step with `P(D_i >= clock_d) - P(D_i >= clock_d + advance)` (`survival_at`),
+  so a slower clock stretches every state's duration and a stopped one (0) holds the chain
+  where it is: adaptive durations with the rate as the observed variable.
+
+  Args:
+    model: TP-HSMM with K states. state: `ForwardState`, log_elapsed (K, d_max).
+    clock: (d_max,) elapsed demonstrations' steps of each segment age, after this step
+      (non-decreasing, `clock[0] = advance`). advance: () >= 0, this step's increment.
+    log_obs: (K,) observation log-densities, or None.
+
+  Returns:
+    The `ForwardState` at this step.
+  """
+  d_max = state.log_elapsed.shape[1]
+  logp = _duration_log_probs(model, d_max, None)
+  log_surv = jax.lax.cumlogsumexp(logp, axis=1, reverse=True)
+  surv = survival_at(log_surv, clock)
+  ends = jnp.maximum(surv - survival_at(log_surv, clock + advance), 0.0)
+  return _step(model, state, log_obs, _safe_log(ends), _safe_log(surv))
 
 
 def forward_filter(model: TPHSMM, state: ForwardState, log_obs=None, u=None,

@@ -1,27 +1,28 @@
-"""Online reproduction: the reference and the gains of one control step from the
-frames as they are at that step and, in the phase-driven mode, from the HSMM forward variable.
+"""Online reproduction: the reference and the gains of one control step from the frames as
+they are at that step and, in the phase-driven mode, from the partner's lead and the HSMM.
 
 Per control step t (`phase_step`, one pure function of one instance; scan it, vmap it):
 
-  A_t, b_t        = frames_at(...)                       the frames as they are now
-  gmm_t           = product(hsmm.gmm, A_t, b_t)           Eqs. (6)-(8)
-  state           = forward_step(hsmm, state, beta log N_i(zeta_t), u_t)   (hsmm.py)
-  tau_hat         = forward_phase(...)                     the demonstrations' time the
-                    forward variable puts the task at: sum over states i and segment ages d
-                    of P(s_t = i, age d | zeta_1..t) (onset_i + min(d, L_i) dt)
-  tau, rho        = phase_filter(tau_hat)                 phase and its rate (dtau/dt)
-  zetabar, Sigma  = GMR on time at tau (Eqs. (10)-(15)) with the velocity scaled by rho:
-                    [x(tau); rho xd(tau); f(tau)]; its rate [xdbar; rho^2 xd'(tau);
-                    rho f'(tau)] (exact derivatives in tau, `jax.jvp`), so that c of Eq. (22)
-                    has no position row (the reference moves at its own velocity)
-  gains           = impedance_gains(zetabar, Sigma, R) for that one step: Eq. (21)'s CARE
-                    (a solve per control step, `care.solve_care_result`), Eqs. (18)-(22)
+  b_t            = frames_at(t)                          the frames as they are now
+  v              = path_chord(tau)                       the path's velocity over tau +- window
+  delta          = (f - fbar(tau)) . v / (k_h (|v|^2 + v_0^2))
+                   the partner's lead (s): a plan delta ahead pulls with k_h v delta beyond the
+                   reference's force (least squares; v_0: no lead is read where the path rests)
+  advance, rho   = `phase_filter`: an alpha-beta filter of delta (bandwidth omega); the rate
+                   learns while the path moves and returns to 1 where it rests;
+                   tau = min(tau + advance, t_end), run at r = advance / dt (never backwards)
+  forward        = `hsmm.warped_forward_step` on the demonstrations' clock advanced as tau is
+                   (durations stretch with the tempo); with beta > 0 it weighs beta log N_i(zeta)
+                   and its phase (`forward_phase`) minus tau adds to the next lead
+  zetabar, Sigma = `phase_reference`: the time-driven path x(tau) (`path_at`) plus GMR's
+                   position move with the frames, GMR's force and covariance at tau (Eqs.
+                   (10)-(15)); velocity and rates the exact total derivatives along
+                   (tau + r s, t + s), so c of Eq. (22) has no position row
+  gains          = impedance_gains(zetabar, Sigma, R) for that step (Eqs. (18)-(22), one CARE)
 
-The forward variable's own state-driven GMR (`hsmm.state_gmr`) holds each state's mean (a
-staircase of K points); here it gives the phase, and GMR on time at that phase gives a
-reference that moves within a state as the time-driven one does (at tau = t they are the
-same GMR). With moving frames and `phase` off, `moving_time_reference` is the time-driven
-reference with the product taken per control step (vmapped over t).
+At tau = t with the frames at rest the reference is the time-driven one. With moving frames
+and `phase` off, `moving_time_reference` is the time-driven reference with the product taken
+per control step (vmapped over t). Design and measurements: docs/hsmm.md.
 """
 
 from typing import NamedTuple
@@ -85,15 +86,20 @@ class PhaseModel(NamedTuple):
   """The constants of a phase-driven reproduction (one instance; D = 1 + 3 d).
 
   Attributes:
-    hsmm: `hsmm.TPHSMM`, durations in control steps.
+    hsmm: `hsmm.TPHSMM`, durations in control steps of the demonstrations' clock.
     a: (P, D, D), b: (P, D) the frames at the start; b_shift: (P, D) their move;
     shift_time, shift_duration: () s (`shift_fraction`).
     onset: (K,) s, when each state begins in the demonstrations' time.
-    axis: (d,) unit vector of the carrying direction (start -> target): u = f . axis.
-    r: (2d, 2d) R (Eq. (18)). beta: () in (0, 1], the observation's temper.
+    window: () s, half-width of the path's chord the lead is read along (`path_chord`).
+    r: (2d, 2d) R (Eq. (18)). beta: () in [0, 1], the observation's temper (0: none).
     dt: () s, the control period. omega: () 1/s, the phase filter's bandwidth
-      (`phase_filter`).
-    rho_max: () the largest phase rate.
+      (`phase_filter`). rho_max: () the largest phase rate.
+    stiffness: () N/m, k_h, the partner's stiffness the lead is read with.
+    v0: () m/s, the speed below which a force implies little lead.
+    t_end: () s, the demonstrations' end: the phase stops there.
+    path: (T, 3, d) the time-driven reference's positions and their first and second time
+      derivatives `[x; x'; x'']` for the frames at the start, on the control times ending at
+      t_end (`reproduction.time_reference`; `path_from_reference`): the phase reads it at tau.
   """
 
   hsmm: hsmm_lib.TPHSMM
@@ -103,25 +109,35 @@ class PhaseModel(NamedTuple):
   shift_time: jax.Array
   shift_duration: jax.Array
   onset: jax.Array
-  axis: jax.Array
+  window: jax.Array
   r: jax.Array
   beta: jax.Array
   dt: jax.Array
   omega: jax.Array
   rho_max: jax.Array
+  stiffness: jax.Array
+  v0: jax.Array
+  t_end: jax.Array
+  path: jax.Array
 
 
 class PhaseState(NamedTuple):
-  """The carry of `phase_step`: forward (`hsmm.ForwardState`), tau () s, rho () 1."""
+  """The carry of `phase_step`: forward (`hsmm.ForwardState`), clock (d_max,) the
+  demonstrations' steps each segment age has lasted, tau () s, rho () 1, and at tau the
+  path's chord velocity v (d,) m/s (`path_chord`) and the reference force fbar (d,) N."""
 
   forward: hsmm_lib.ForwardState
+  clock: jax.Array
   tau: jax.Array
   rho: jax.Array
+  v: jax.Array
+  fbar: jax.Array
 
 
 class PhaseInfo(NamedTuple):
-  """What a step reports: tau_hat () the forward variable's raw phase (s), tau () the filtered
-  one, rho () its rate, h (K,) the occupancy, u () the adaptive-duration input (N)."""
+  """What a step reports: tau_hat () the partner's phase the force implies (tau + delta, s),
+  tau () the phase, rho () its rate, h (K,) the occupancy, u () the force excess along the
+  carrying direction (N)."""
 
   tau_hat: jax.Array
   tau: jax.Array
@@ -137,52 +153,119 @@ def state_onsets(hsmm: hsmm_lib.TPHSMM, dt) -> jax.Array:
 
 
 def init_phase(pm: PhaseModel, d_max: int, t0) -> PhaseState:
-  """The state before the first step: the chain entered from `initial`, tau = t0, rho = 1."""
+  """The state before the first step: the chain entered from `initial`, tau = t0, rho = 1, the
+  reference's rate and force along the carrying direction at t0."""
   dtype = pm.a.dtype
-  return PhaseState(hsmm_lib.init_forward(pm.hsmm, d_max), jnp.asarray(t0, dtype),
-                    jnp.ones((), dtype))
+  tau = jnp.asarray(t0, dtype)
+  d = pm.path.shape[-1]
+  v = path_chord(pm, tau)
+  fbar = _gmr_at(product(pm.hsmm.gmm, pm.a, pm.b), tau)[0][2 * d:]
+  return PhaseState(hsmm_lib.init_forward(pm.hsmm, d_max), jnp.zeros((d_max,), dtype), tau,
+                    jnp.ones((), dtype), v, fbar)
 
 
-def forward_phase(pm: PhaseModel, fwd: hsmm_lib.ForwardState, u):
-  """(mean () s, variance () s^2): the demonstrations' time of the forward variable (module docstring): the expected
-  `onset_i + min(d, L_i) dt` over states and segment ages, `L_i = a_i + b_i u` the state's
-  expected length (an age beyond it holds the phase at the state's end)."""
+def forward_phase(pm: PhaseModel, fwd: hsmm_lib.ForwardState, clock):
+  """(mean () s, variance () s^2): the demonstrations' time of the forward variable (module
+  docstring): the expected `onset_i + min(clock_d, L_i) dt` over states and segment ages, L_i
+  the state's mean duration (a segment older than it holds the phase at the state's end)."""
   d_max = fwd.log_elapsed.shape[1]
-  u = jnp.zeros((), pm.dt.dtype if hasattr(pm.dt, "dtype") else float) if u is None else u
-  logp = hsmm_lib._duration_log_probs(pm.hsmm, d_max, u)
-  log_surv = jax.lax.cumlogsumexp(logp, axis=1, reverse=True)
-  w = jax.nn.softmax((fwd.log_elapsed + log_surv).reshape(-1)).reshape(logp.shape)
-  ages = jnp.arange(1, d_max + 1, dtype=logp.dtype)
-  length = jnp.maximum(pm.hsmm.duration_mean + pm.hsmm.duration_slope * u, 1.0)
-  when = pm.onset[:, None] + jnp.minimum(ages[None, :], length[:, None]) * pm.dt
+  logp = hsmm_lib._duration_log_probs(pm.hsmm, d_max, None)
+  surv = hsmm_lib.survival_at(jax.lax.cumlogsumexp(logp, axis=1, reverse=True), clock)
+  w = jax.nn.softmax((fwd.log_elapsed + hsmm_lib._safe_log(surv)).reshape(-1)).reshape(
+      logp.shape)
+  length = jnp.maximum(pm.hsmm.duration_mean, 1.0)
+  when = pm.onset[:, None] + jnp.minimum(clock[None, :], length[:, None]) * pm.dt
   mean = jnp.sum(w * when)
   return mean, jnp.sum(w * (when - mean) ** 2)
 
 
-def phase_filter(pm: PhaseModel, ps: PhaseState, tau_hat):
-  """Alpha-beta filter of the phase (critically damped, bandwidth omega 1/s): tau follows
-  tau_hat with no steady lag at a constant rate; rho, its rate, is clipped to [0, rho_max].
-  Returns (tau, rho)."""
+def partner_lead(pm: PhaseModel, ps: PhaseState, f):
+  """(u () N, delta () s): the sensed force f (d,)'s excess over the reference's along the
+  path at the phase tracked so far, and the partner's lead it implies (module docstring):
+  the least-squares delta of `f - fbar = k_h v delta`, v the path's chord velocity, with
+  v_0 regularizing it where the path rests."""
+  excess = f - ps.fbar
+  vv = jnp.dot(ps.v, ps.v)
+  u = jnp.dot(excess, ps.v) * jax.lax.rsqrt(vv + 1e-12)
+  return u, jnp.dot(excess, ps.v) / (pm.stiffness * (vv + pm.v0 * pm.v0))
+
+
+def phase_filter(pm: PhaseModel, ps: PhaseState, delta):
+  """Alpha-beta filter of the lead delta (critically damped, bandwidth omega 1/s): returns the
+  phase's increment this step, `rho dt + 2 omega dt delta` clipped to [0, rho_max dt] (s),
+  and the new rate `rho + w omega^2 dt delta + (1 - w) omega dt (1 - rho)` clipped to
+  [0, rho_max]. `w = |v|^2 / (|v|^2 + v_0^2)` is how much of a lead the force shows at the
+  path's speed |v|: while the path moves the rate settles on the partner's tempo with no
+  steady lead; where it rests a force is a disagreement on where to be, not on when, and the
+  rate returns to the demonstrations' (the HSMM's durations without observations)."""
   wdt = pm.omega * pm.dt
-  pred = ps.tau + ps.rho * pm.dt
-  resid = tau_hat - pred
-  return pred + 2.0 * wdt * resid, jnp.clip(ps.rho + wdt * wdt * resid / pm.dt, 0.0,
-                                            pm.rho_max)
+  vv = jnp.dot(ps.v, ps.v)
+  w = vv / (vv + pm.v0 * pm.v0)
+  advance = jnp.clip(ps.rho * pm.dt + 2.0 * wdt * delta, 0.0, pm.rho_max * pm.dt)
+  rho = ps.rho + w * wdt * wdt * delta / pm.dt + (1.0 - w) * wdt * (1.0 - ps.rho)
+  return advance, jnp.clip(rho, 0.0, pm.rho_max)
 
 
-def phase_reference(gmm: GMM, tau, rho):
-  """GMR on time at the phase tau, velocity scaled by the phase rate rho: (state (n,), rate
-  (n,), covariance (n, n)) (module docstring)."""
-  def at(s):
-    m, c = gmr_trajectory(gmm, s[None])
-    return m[0], c[0]
+def path_from_reference(ref: TimeReference) -> jax.Array:
+  """(T, 3, d) `[x; x'; x'']` of a time-driven reference (T leading, n = 3 d)."""
+  d = ref.state.shape[-1] // 3
+  return jnp.stack([ref.state[:, :d], ref.state[:, d:2 * d], ref.rate[:, d:2 * d]], axis=1)
 
-  (mean, cov), (dmean, _) = jax.jvp(at, (tau,), (jnp.ones_like(tau),))
-  d = mean.shape[-1] // 3
-  x, xd, f = mean[:d], rho * mean[d:2 * d], mean[2 * d:]
-  state = jnp.concatenate([x, xd, f])
-  rate = jnp.concatenate([xd, rho * rho * dmean[d:2 * d], rho * dmean[2 * d:]])
-  return state, rate, cov
+
+def path_chord(pm: PhaseModel, tau) -> jax.Array:
+  """(d,) m/s: the path's mean velocity over `[tau - window, tau + window]` (clipped to the
+  demonstrations' times), the direction a partner ahead or behind pulls along, also where
+  the path rests for a moment (the hold before the carry)."""
+  n = pm.path.shape[0]
+  lo = jnp.maximum(tau - pm.window, pm.t_end - (n - 1) * pm.dt)
+  hi = jnp.minimum(tau + pm.window, pm.t_end)
+  return (path_at(pm, hi)[0] - path_at(pm, lo)[0]) / jnp.maximum(hi - lo, pm.dt)
+
+
+def path_at(pm: PhaseModel, tau) -> jax.Array:
+  """(3, d) `pm.path` at the phase tau, linear between control times (held beyond them)."""
+  n = pm.path.shape[0]
+  s = jnp.clip((tau - pm.t_end) / pm.dt + (n - 1), 0.0, n - 1.0)
+  i = jnp.minimum(jnp.floor(s), n - 2).astype(jnp.int32)
+  w = s - i
+  return (1.0 - w) * pm.path[i] + w * pm.path[i + 1]
+
+
+def _gmr_at(gmm: GMM, tau):
+  m, c = gmr_trajectory(gmm, jnp.reshape(tau, (1,)))
+  return m[0], c[0]
+
+
+def phase_reference(pm: PhaseModel, tau, rate, t):
+  """The reference of a control step at the phase tau, run at `rate` (demonstrations' s per
+  s), with the frames as they are at t (module docstring).
+
+  The position is the time-driven path read at tau (`path_at`) plus the move of GMR's
+  position mean the frames' move makes, `X(tau; b_t) - X(tau; b_0)` (Eqs. (6)-(13); 0 while
+  the frames are at the start); the force and the covariance are GMR's at tau for the frames
+  at t. Its rates are exact total derivatives along `(tau + rate s, t + s)` (`jax.jvp`), so
+  the velocity is the position's derivative and c of Eq. (22) has no position row.
+
+  Returns:
+    (state (3 d,) `[x; xd; f]`, rate (3 d,) `[xd; xdd; fd]`, covariance (3 d, 3 d)).
+  """
+  d = pm.path.shape[-1]
+  gmm0 = product(pm.hsmm.gmm, pm.a, pm.b)
+
+  def moved(s):  # [X(tau'; b_t') - X(tau'; b_0); F(tau'; b_t')] at tau' = tau + rate s, t' = t + s
+    b_t = frames_at(pm.b, pm.b_shift, t + s, pm.shift_time, pm.shift_duration)
+    at = tau + rate * s
+    m = _gmr_at(product(pm.hsmm.gmm, pm.a, b_t), at)[0]
+    return jnp.concatenate([m[:d] - _gmr_at(gmm0, at)[0][:d], m[2 * d:]])
+
+  zero, one = jnp.zeros_like(tau), jnp.ones_like(tau)
+  (h0, h1), (_, h2) = jax.jvp(lambda s: jax.jvp(moved, (s,), (one,)), (zero,), (one,))
+  x, xd, xdd = path_at(pm, tau)
+  vel = rate * xd + h1[:d]
+  state = jnp.concatenate([x + h0[:d], vel, h0[d:]])
+  ref_rate = jnp.concatenate([vel, rate * rate * xdd + h2[:d], h1[d:]])
+  b_t = frames_at(pm.b, pm.b_shift, t, pm.shift_time, pm.shift_duration)
+  return state, ref_rate, _gmr_at(product(pm.hsmm.gmm, pm.a, b_t), tau)[1]
 
 
 def step_gains(state, rate, cov, r, **gain_options) -> ImpedanceGains:
@@ -204,16 +287,24 @@ def phase_step(pm: PhaseModel, ps: PhaseState, zeta, t, obs_dims, **gain_options
   Returns:
     (PhaseState, ImpedanceGains of the step (no T axis), PhaseInfo).
   """
-  d = pm.axis.shape[0]
+  d = pm.path.shape[-1]
   b_t = frames_at(pm.b, pm.b_shift, t, pm.shift_time, pm.shift_duration)
   gmm = product(pm.hsmm.gmm, pm.a, b_t)
   xi = jnp.concatenate([jnp.reshape(t, (1,)).astype(zeta.dtype), zeta])
   idx = tuple(obs_dims)
   log_obs = pm.beta * hsmm_lib.observation_loglik(gmm, xi[jnp.asarray(idx)], idx)
-  u = jnp.dot(zeta[2 * d:3 * d], pm.axis)
-  fwd = hsmm_lib._forward_step(pm.hsmm, ps.forward, log_obs, u)
-  tau_hat, _ = forward_phase(pm, fwd, u)
-  tau, rho = phase_filter(pm, ps, tau_hat)
-  state, rate, cov = phase_reference(gmm, tau, rho)
-  g = step_gains(state, rate, cov, pm.r, **gain_options)
-  return PhaseState(fwd, tau, rho), g, PhaseInfo(tau_hat, tau, rho, fwd.h, u)
+  u, delta = partner_lead(pm, ps, zeta[2 * d:3 * d])
+  # with observations, the forward variable's phase (of the steps so far) corrects the lead
+  lead = delta + jnp.where(pm.beta > 0, forward_phase(pm, ps.forward, ps.clock)[0] - ps.tau,
+                           0.0)
+  advance, rho = phase_filter(pm, ps, lead)
+  tau = jnp.minimum(ps.tau + advance, pm.t_end)
+  rate = jnp.where(tau < pm.t_end, advance / pm.dt, 0.0)
+  steps = advance / pm.dt  # demonstrations' steps this control step
+  clock = jnp.concatenate([steps[None], ps.clock[:-1] + steps])
+  fwd = hsmm_lib.warped_forward_step(pm.hsmm, ps.forward, clock, steps, log_obs)
+  state, ref_rate, cov = phase_reference(pm, tau, rate, t)
+  g = step_gains(state, ref_rate, cov, pm.r, **gain_options)
+  v, fbar = path_chord(pm, tau), state[2 * d:]
+  return (PhaseState(fwd, clock, tau, rho, v, fbar), g,
+          PhaseInfo(ps.tau + delta, tau, rate, fwd.h, u))
