@@ -296,6 +296,9 @@ class TuneConfig:
                   "grid_best (the constant grid's best point on the training frames: a grid "
                   "search, then the gradient from there)", choices=("config", "grid_best"))
   n_train_frames: int = opt(64, "training start/target frame pairs", lo=1)
+  n_validation_frames: int = opt(0, "of the training frames, the last ones held back as a "
+                                 "validation split: a step is accepted only if their J does "
+                                 "not rise either (early stopping); 0 = none", lo=0)
   n_heldout_frames: int = opt(256, "held-out frame pairs (reported against r = 0.01 I)", lo=1)
   checkpoint: bool = opt(True, "jax.checkpoint the rollout (memory for recompute)")
   n_devices: int = opt(0, "devices to shard over; 0 = all of the machine", lo=0)
