@@ -69,6 +69,12 @@ def d_max(hsmm: TPHSMM, slowest: float) -> int:
   return int(max(10, np.ceil(2.0 * m.max())))
 
 
+def lead_mask(d: int) -> np.ndarray:
+  """(d,) the dims the partner's lead is read along: all but the last, the vertical of every
+  robot (`PhaseModel.lead_mask`)."""
+  return np.concatenate([np.ones(d - 1), np.zeros(1)])
+
+
 def target_shift(config, b, d: int) -> np.ndarray:
   """(B, P, D) the frames' move: `rollout.target_shift` on the target frame's origin (frame
   1); zeros when none."""
@@ -99,7 +105,8 @@ def online(config, hsmm: TPHSMM, a, b, b_shift, cost, times, dtype, path) -> sim
   pm = online_lib.PhaseModel(
       hsmm=hs, a=f(a), b=f(b), b_shift=f(b_shift),
       shift_time=rep(ro.target_shift_time), shift_duration=rep(ro.target_shift_duration),
-      onset=rep(online_lib.state_onsets(hsmm, dt)), window=rep(c.hsmm_window), r=rep(cost),
+      onset=rep(online_lib.state_onsets(hsmm, dt)), window=rep(c.hsmm_window),
+      lead_mask=f(np.broadcast_to(lead_mask(d), (n, d))), r=rep(cost),
       beta=rep(c.hsmm_beta), dt=rep(dt), omega=rep(c.hsmm_bandwidth), rho_max=rep(2.0),
       stiffness=rep(c.hsmm_partner_stiffness), v0=rep(c.hsmm_v0), t_end=rep(float(times[-1])),
       path=f(path))

@@ -76,8 +76,8 @@ def _planar_phase_model(model, a, b, b_shift, times, dt=0.01):
               jnp.full(k, 10.0, F64), jnp.zeros(k, F64), jnp.ones(k, F64))
   ref = tg.time_reference(tg.product(model, a, b), times, dt, "smooth", (4e-6, 1e-2))
   return online.PhaseModel(hs, a, b, b_shift, 2.0, 0.5, online.state_onsets(hs, dt),
-                           0.5, jnp.eye(4, dtype=F64), 0.0, dt, 3.0,
-                           2.0, 300.0, 0.05, times[-1], online.path_from_reference(ref)), ref
+                           0.5, jnp.asarray([1.0, 0.0], F64), jnp.eye(4, dtype=F64), 0.0, dt,
+                           3.0, 2.0, 300.0, 0.05, times[-1], online.path_from_reference(ref)), ref
 
 
 def test_phase_reference_reads_the_time_path_and_moves_with_the_frames(planar_model):
@@ -96,6 +96,10 @@ def test_phase_reference_reads_the_time_path_and_moves_with_the_frames(planar_mo
   np.testing.assert_allclose(rrate[:2], state[2:4], atol=1e-12)
   np.testing.assert_allclose(rrate[2:4], 0.36 * ref.rate[i, 2:4], atol=1e-12)
   np.testing.assert_allclose(cov, ref.covariance[i], atol=1e-12)
+  # a partner at tempo 0.7: the horizontal force (x1) expected 0.7 times, the vertical as is
+  slow, slow_rate, _ = online.phase_reference(pm, tau, rate, jnp.asarray(1.0, F64), 0.7)
+  np.testing.assert_allclose(slow[4:], [0.7 * state[4], state[5]], atol=1e-12)
+  np.testing.assert_allclose(slow_rate[4:], [0.7 * rrate[4], rrate[5]], atol=1e-12)
   # mid-move: the rates are the total derivatives along (tau + rate s, t + s)
   t = jnp.asarray(2.2, F64)
   ref_at = lambda s: online.phase_reference(pm, tau + rate * s, rate, t + s)[0]  # noqa: E731
@@ -166,7 +170,8 @@ def _chain():
               jnp.zeros(k, F64), jnp.full(k, 2.0, F64))
   pm = online.PhaseModel(hs, jnp.tile(jnp.eye(7, dtype=F64), (1, 1, 1)), jnp.zeros((1, 7), F64),
                          jnp.zeros((1, 7), F64), 0.0, 0.0, online.state_onsets(hs, dt),
-                         0.5, jnp.eye(4, dtype=F64), 0.0, dt, 3.0, 2.0, 300.0, 0.05, 10.0,
+                         0.5, jnp.ones(2, F64), jnp.eye(4, dtype=F64), 0.0, dt, 3.0, 2.0,
+                         300.0, 0.05, 10.0,
                          jnp.zeros((1001, 3, 2), F64))
   return hs, pm
 
@@ -210,9 +215,9 @@ def test_partner_lead_reads_a_lead_from_the_force_and_the_filter_locks_on_a_temp
                              atol=1e-15)
   # the filter on a partner at tempo 0.7 on a path that moves (w = 1): the lead (partner -
   # phase) fed back settles the rate on 0.7 with no steady lead
-  def locked(pm, ps):
+  def locked(pm, ps, n=1000):
     tau, rho, p = 0.0, 1.0, 0.0
-    for _ in range(1000):
+    for _ in range(n):
       p += 0.7 * pm.dt
       lead = p - tau
       adv, rho_new = online.phase_filter(pm, ps._replace(rho=jnp.asarray(rho, F64)),
@@ -223,17 +228,16 @@ def test_partner_lead_reads_a_lead_from_the_force_and_the_filter_locks_on_a_temp
   rho, lead = locked(pm._replace(v0=0.0), ps)
   np.testing.assert_allclose(rho, 0.7, atol=1e-3)
   np.testing.assert_allclose(lead, 0.0, atol=1e-4)
-  # at w = 0.2 the rate is pulled towards 1 and the phase trails by the lead that balances it
-  # (rate constant: w omega delta = -(1 - w)(1 - rho); advance = rho + 2 omega delta = 0.7)
-  rho, lead = locked(pm._replace(v0=0.4), ps)
-  w, om = 0.04 / 0.2, 3.0
-  want = -0.3 * (1 - w) / (om * (2 - w))
-  np.testing.assert_allclose(lead, want, rtol=1e-3)
-  np.testing.assert_allclose(rho, 0.7 - 2 * om * want, rtol=1e-3)
-  # where the path rests (v = 0) a force leaves the rate to return to 1
+  # at w = 0.2 the rate learns slower (its slow mode: omega (1 - sqrt(1 - w)) = 0.32/s) and
+  # still settles with no steady lead
+  rho, lead = locked(pm._replace(v0=0.4), ps, 3000)
+  np.testing.assert_allclose(rho, 0.7, atol=1e-3)
+  np.testing.assert_allclose(lead, 0.0, atol=1e-3)
+  # where the path rests (v = 0) a force moves the phase but not the rate
   rest = ps._replace(v=jnp.zeros(2, F64), rho=jnp.asarray(0.5, F64))
-  adv, rho = online.phase_filter(pm, rest, jnp.asarray(0.0, F64))
-  np.testing.assert_allclose(rho, 0.5 + 3.0 * 0.01 * 0.5, rtol=1e-12)
+  adv, rho = online.phase_filter(pm, rest, jnp.asarray(-0.001, F64))
+  np.testing.assert_allclose(rho, 0.5, rtol=1e-12)
+  np.testing.assert_allclose(adv, 0.5 * 0.01 - 2 * 3.0 * 0.01 * 0.001, rtol=1e-12)
 
 
 class _Replay:

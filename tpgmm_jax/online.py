@@ -4,20 +4,21 @@ they are at that step and, in the phase-driven mode, from the partner's lead and
 Per control step t (`phase_step`, one pure function of one instance; scan it, vmap it):
 
   b_t            = frames_at(t)                          the frames as they are now
-  v              = path_chord(tau)                       the path's velocity over tau +- window
+  v              = m * path_chord(tau)                   the path's velocity over tau +-
+                   window, horizontal (m = lead_mask: vertically the force is weight and height)
   delta          = (f - fbar(tau)) . v / (k_h (|v|^2 + v_0^2))
                    the partner's lead (s): a plan delta ahead pulls with k_h v delta beyond the
                    reference's force (least squares; v_0: no lead is read where the path rests)
   advance, rho   = `phase_filter`: an alpha-beta filter of delta (bandwidth omega); the rate
-                   learns while the path moves and returns to 1 where it rests;
+                   learns while the path moves and holds where it rests;
                    tau = min(tau + advance, t_end), run at r = advance / dt (never backwards)
   forward        = `hsmm.warped_forward_step` on the demonstrations' clock advanced as tau is
                    (durations stretch with the tempo); with beta > 0 it weighs beta log N_i(zeta)
                    and its phase (`forward_phase`) minus tau adds to the next lead
   zetabar, Sigma = `phase_reference`: the time-driven path x(tau) (`path_at`) plus GMR's
-                   position move with the frames, GMR's force and covariance at tau (Eqs.
-                   (10)-(15)); velocity and rates the exact total derivatives along
-                   (tau + r s, t + s), so c of Eq. (22) has no position row
+                   position move with the frames, GMR's force (horizontally times rho) and
+                   covariance at tau (Eqs. (10)-(15)); velocity and rates the exact total
+                   derivatives along (tau + r s, t + s), so c of Eq. (22) has no position row
   gains          = impedance_gains(zetabar, Sigma, R) for that step (Eqs. (18)-(22), one CARE)
 
 At tau = t with the frames at rest the reference is the time-driven one. With moving frames
@@ -91,6 +92,8 @@ class PhaseModel(NamedTuple):
     shift_time, shift_duration: () s (`shift_fraction`).
     onset: (K,) s, when each state begins in the demonstrations' time.
     window: () s, half-width of the path's chord the lead is read along (`path_chord`).
+    lead_mask: (d,) 1 on the dims the lead is read along, 0 on the vertical one: there the
+      partner's force carries their share of the weight and their height, not their timing.
     r: (2d, 2d) R (Eq. (18)). beta: () in [0, 1], the observation's temper (0: none).
     dt: () s, the control period. omega: () 1/s, the phase filter's bandwidth
       (`phase_filter`). rho_max: () the largest phase rate.
@@ -110,6 +113,7 @@ class PhaseModel(NamedTuple):
   shift_duration: jax.Array
   onset: jax.Array
   window: jax.Array
+  lead_mask: jax.Array
   r: jax.Array
   beta: jax.Array
   dt: jax.Array
@@ -124,7 +128,8 @@ class PhaseModel(NamedTuple):
 class PhaseState(NamedTuple):
   """The carry of `phase_step`: forward (`hsmm.ForwardState`), clock (d_max,) the
   demonstrations' steps each segment age has lasted, tau () s, rho () 1, and at tau the
-  path's chord velocity v (d,) m/s (`path_chord`) and the reference force fbar (d,) N."""
+  direction the lead is read along v (d,) m/s (`lead_mask` times `path_chord`) and the
+  reference force fbar (d,) N."""
 
   forward: hsmm_lib.ForwardState
   clock: jax.Array
@@ -158,7 +163,7 @@ def init_phase(pm: PhaseModel, d_max: int, t0) -> PhaseState:
   dtype = pm.a.dtype
   tau = jnp.asarray(t0, dtype)
   d = pm.path.shape[-1]
-  v = path_chord(pm, tau)
+  v = pm.lead_mask * path_chord(pm, tau)
   fbar = _gmr_at(product(pm.hsmm.gmm, pm.a, pm.b), tau)[0][2 * d:]
   return PhaseState(hsmm_lib.init_forward(pm.hsmm, d_max), jnp.zeros((d_max,), dtype), tau,
                     jnp.ones((), dtype), v, fbar)
@@ -193,17 +198,15 @@ def partner_lead(pm: PhaseModel, ps: PhaseState, f):
 def phase_filter(pm: PhaseModel, ps: PhaseState, delta):
   """Alpha-beta filter of the lead delta (critically damped, bandwidth omega 1/s): returns the
   phase's increment this step, `rho dt + 2 omega dt delta` clipped to [0, rho_max dt] (s),
-  and the new rate `rho + w omega^2 dt delta + (1 - w) omega dt (1 - rho)` clipped to
-  [0, rho_max]. `w = |v|^2 / (|v|^2 + v_0^2)` is how much of a lead the force shows at the
-  path's speed |v|: while the path moves the rate settles on the partner's tempo with no
-  steady lead; where it rests a force is a disagreement on where to be, not on when, and the
-  rate returns to the demonstrations' (the HSMM's durations without observations)."""
+  and the new rate `rho + w omega^2 dt delta` clipped to [0, rho_max]. `w = |v|^2 / (|v|^2 +
+  v_0^2)` is how much of a lead the force shows at the path's speed |v|: while the path moves
+  the rate settles on the partner's tempo with no steady lead; where it rests the rate holds
+  the tempo read while it moved."""
   wdt = pm.omega * pm.dt
   vv = jnp.dot(ps.v, ps.v)
   w = vv / (vv + pm.v0 * pm.v0)
   advance = jnp.clip(ps.rho * pm.dt + 2.0 * wdt * delta, 0.0, pm.rho_max * pm.dt)
-  rho = ps.rho + w * wdt * wdt * delta / pm.dt + (1.0 - w) * wdt * (1.0 - ps.rho)
-  return advance, jnp.clip(rho, 0.0, pm.rho_max)
+  return advance, jnp.clip(ps.rho + w * wdt * wdt * delta / pm.dt, 0.0, pm.rho_max)
 
 
 def path_from_reference(ref: TimeReference) -> jax.Array:
@@ -236,15 +239,17 @@ def _gmr_at(gmm: GMM, tau):
   return m[0], c[0]
 
 
-def phase_reference(pm: PhaseModel, tau, rate, t):
+def phase_reference(pm: PhaseModel, tau, rate, t, tempo=1.0):
   """The reference of a control step at the phase tau, run at `rate` (demonstrations' s per
-  s), with the frames as they are at t (module docstring).
+  s), with the frames as they are at t, for a partner at `tempo` (module docstring).
 
   The position is the time-driven path read at tau (`path_at`) plus the move of GMR's
   position mean the frames' move makes, `X(tau; b_t) - X(tau; b_0)` (Eqs. (6)-(13); 0 while
   the frames are at the start); the force and the covariance are GMR's at tau for the frames
-  at t. Its rates are exact total derivatives along `(tau + rate s, t + s)` (`jax.jvp`), so
-  the velocity is the position's derivative and c of Eq. (22) has no position row.
+  at t, its horizontal components (`lead_mask`) times the tempo: the demonstrated partners
+  trailed the teacher, and a trailing partner's force grows with the carry's speed. Its rates
+  are exact total derivatives along `(tau + rate s, t + s)` (`jax.jvp`), so the velocity is
+  the position's derivative and c of Eq. (22) has no position row.
 
   Returns:
     (state (3 d,) `[x; xd; f]`, rate (3 d,) `[xd; xdd; fd]`, covariance (3 d, 3 d)).
@@ -262,8 +267,9 @@ def phase_reference(pm: PhaseModel, tau, rate, t):
   (h0, h1), (_, h2) = jax.jvp(lambda s: jax.jvp(moved, (s,), (one,)), (zero,), (one,))
   x, xd, xdd = path_at(pm, tau)
   vel = rate * xd + h1[:d]
-  state = jnp.concatenate([x + h0[:d], vel, h0[d:]])
-  ref_rate = jnp.concatenate([vel, rate * rate * xdd + h2[:d], h1[d:]])
+  scale = 1.0 + pm.lead_mask * (tempo - 1.0)
+  state = jnp.concatenate([x + h0[:d], vel, scale * h0[d:]])
+  ref_rate = jnp.concatenate([vel, rate * rate * xdd + h2[:d], scale * h1[d:]])
   b_t = frames_at(pm.b, pm.b_shift, t, pm.shift_time, pm.shift_duration)
   return state, ref_rate, _gmr_at(product(pm.hsmm.gmm, pm.a, b_t), tau)[1]
 
@@ -303,8 +309,8 @@ def phase_step(pm: PhaseModel, ps: PhaseState, zeta, t, obs_dims, **gain_options
   steps = advance / pm.dt  # demonstrations' steps this control step
   clock = jnp.concatenate([steps[None], ps.clock[:-1] + steps])
   fwd = hsmm_lib.warped_forward_step(pm.hsmm, ps.forward, clock, steps, log_obs)
-  state, ref_rate, cov = phase_reference(pm, tau, rate, t)
+  state, ref_rate, cov = phase_reference(pm, tau, rate, t, rho)
   g = step_gains(state, ref_rate, cov, pm.r, **gain_options)
-  v, fbar = path_chord(pm, tau), state[2 * d:]
+  v, fbar = pm.lead_mask * path_chord(pm, tau), state[2 * d:]
   return (PhaseState(fwd, clock, tau, rho, v, fbar), g,
           PhaseInfo(ps.tau + delta, tau, rate, fwd.h, u))
