@@ -127,7 +127,7 @@ class ControlConfig:
                          "phase follows the partner's force alone; the robot's own x, xd "
                          "confirm whatever phase it tracks): 1 counts each control step as "
                          "independent", lo=0.0, hi=1.0)
-  hsmm_bandwidth: float = opt(3.0, "hsmm: bandwidth of the phase filter (1/s): how fast the "
+  hsmm_bandwidth: float = opt(5.0, "hsmm: bandwidth of the phase filter (1/s): how fast the "
                               "phase follows the partner's lead the force implies", lo=0.0,
                               lo_open=True)
   hsmm_partner_stiffness: float = opt(300.0, "hsmm: N/m, the partner's arm stiffness the "
