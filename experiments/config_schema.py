@@ -300,6 +300,9 @@ class TuneConfig:
                                  "validation split: a step is accepted only if their J does "
                                  "not rise either (early stopping); 0 = none", lo=0)
   n_heldout_frames: int = opt(256, "held-out frame pairs (reported against r = 0.01 I)", lo=1)
+  smooth_constraints: bool = opt(False, "constrained objective: the tuner's J estimates each "
+                                 "squared hinge's mean on new frames by a Gaussian kernel of "
+                                 "Silverman's bandwidth over the training rollouts")
   checkpoint: bool = opt(True, "jax.checkpoint the rollout (memory for recompute)")
   n_devices: int = opt(0, "devices to shard over; 0 = all of the machine", lo=0)
   grid_r: tuple[float, ...] = opt((0.001, 0.003, 0.01, 0.03, 0.1), "the constant grid "

@@ -21,7 +21,9 @@ person while the robot still follows the demonstrations and never feels heavy),
 with `m_felt` the largest, over the axes, of the mean felt mass `1 / (1 - K^F_ii)` while
 the partner holds the object (`felt_mass_carrying`) and `e_release` the controller's share
 of the placement error (|x - xbar| at the release). The squared hinges are the quadratic
-penalty of the constraints (0 where they hold, smooth at the bound).
+penalty of the constraints (0 where they hold, smooth at the bound). The tuner may estimate
+their mean on new frames by a Gaussian kernel over the batch instead (`smoothed_hinge`,
+`batch_value(smooth=True)`): a few frames inside a budget then still tell how close they come.
 
 `E_human = int |f_h|^2 dt` (N^2 s) and `E_robot = int |u|^2 dt` (m^2/s^3) are the rollout
 metrics of `sims`, `T_d` (s) the rollout's duration. The reference's own miss of the target
@@ -114,17 +116,48 @@ def felt_mass_carrying(force_gain, times, human) -> jax.Array:
   return jnp.sum(w[:, None] * felt, axis=0) / jnp.maximum(jnp.sum(w), 1.0)
 
 
-def terms(metrics, obj: Objective) -> dict:
+SILVERMAN = 1.06  # Silverman's rule: a Gaussian kernel's bandwidth is 1.06 sigma n^(-1/5)
+
+
+def smoothed_hinge(x: jax.Array, ok: jax.Array) -> jax.Array:
+  """(B,) `E[max(0, x_i + h eps)^2]`, eps ~ N(0, 1): the squared hinge of each rollout under
+  a Gaussian kernel of Silverman's bandwidth `h = 1.06 std(x) n^(-1/5)` (std over the n
+  rollouts that count, `ok` (B,) bool), in closed form `(x^2 + h^2) Phi(x/h) + x h phi(x/h)`.
+
+  The mean over the rollouts is the kernel density estimate of the hinge's expectation on a
+  new frame: unlike the empirical mean, it sees frames that come close to the bound, so a
+  few training frames that all stay inside a budget do not read as a budget never crossed.
+  As n grows, h -> 0 and it becomes the plain `max(0, x)^2` (also where h = 0: n <= 1).
+  """
+  w = ok.astype(x.dtype)
+  n = jnp.sum(w)
+  mean = jnp.sum(w * x) / jnp.maximum(n, 1.0)
+  var = jnp.sum(w * jnp.square(x - mean)) / jnp.maximum(n - 1.0, 1.0)
+  pos = var > 0  # the double select: sqrt's and the division's partials stay finite at 0
+  h = jnp.where(pos, SILVERMAN * jnp.sqrt(jnp.where(pos, var, 1.0))
+                * jnp.maximum(n, 1.0) ** -0.2, 1.0)
+  z = x / h
+  smooth = ((jnp.square(x) + jnp.square(h)) * jax.scipy.stats.norm.cdf(z)
+            + x * h * jax.scipy.stats.norm.pdf(z))
+  return jnp.where(pos, smooth, jnp.square(jnp.maximum(x, 0.0)))
+
+
+def terms(metrics, obj: Objective, smooth_over=None) -> dict:
   """The terms of J (module docstring) by name (`TERMS[obj.kind]`), each (B,) or ().
 
   Args:
     metrics: `sims.Metrics`, or a dict with at least the fields used here ("constrained":
       also `felt_mass`, (B, d) or (d,), `felt_mass_carrying`).
+    smooth_over: None (the plain squared hinges), or (B,) bool, the rollouts whose spread
+      sets the bandwidth of the kernel-smoothed hinges (`smoothed_hinge`; "constrained").
   """
   partner = _get(metrics, "human_effort") / (obj.duration * obj.force_scale ** 2)
   if obj.kind == "constrained":
     felt = jnp.max(jnp.asarray(_get(metrics, "felt_mass")), axis=-1)
-    hinge = lambda x: jnp.square(jnp.maximum(x - 1.0, 0.0))  # noqa: E731
+    if smooth_over is None:
+      hinge = lambda x: jnp.square(jnp.maximum(x - 1.0, 0.0))  # noqa: E731
+    else:
+      hinge = lambda x: smoothed_hinge(x - 1.0, smooth_over)  # noqa: E731
     return {"partner_force": partner,
             "tracking_excess": obj.penalty * hinge(_get(metrics, "tracking_error")
                                                    / obj.tracking_budget),
@@ -150,9 +183,10 @@ def _used(kind: str) -> tuple:
   return ("release_tracking", "tracking_error", "human_effort", "robot_effort")
 
 
-def safe_terms(metrics, obj: Objective) -> tuple[dict, jax.Array]:
-  """The terms of J per rollout (`terms`), 0 where the rollout does not count, and which
-  rollouts count ((B,) or () bool: stable, started where asked, finite figures).
+def safe_terms(metrics, obj: Objective, smooth: bool = False) -> tuple[dict, jax.Array]:
+  """The terms of J per rollout (`terms`; `smooth`: the kernel-smoothed hinges over the
+  rollouts that count), 0 where the rollout does not count, and which rollouts count ((B,)
+  or () bool: stable, started where asked, finite figures).
 
   The double select: a failed rollout's figures are replaced before the terms are computed,
   so their NaN or infinite partials never meet the zero cotangent (0 * NaN = NaN).
@@ -172,7 +206,8 @@ def safe_terms(metrics, obj: Objective) -> tuple[dict, jax.Array]:
     ok = ok & (jnp.all(finite, axis=-1) if name == "felt_mass" else finite)
   safe = {name: jnp.where(ok[..., None] if name == "felt_mass" else ok, v, jnp.ones_like(v))
           for name, v in values.items()}
-  return {k: jnp.where(ok, v, 0.0) for k, v in terms(safe, obj).items()}, ok
+  parts = terms(safe, obj, ok if smooth else None)
+  return {k: jnp.where(ok, v, 0.0) for k, v in parts.items()}, ok
 
 
 def per_rollout(metrics, obj: Objective) -> jax.Array:
@@ -192,12 +227,14 @@ def per_rollout(metrics, obj: Objective) -> jax.Array:
   return jnp.where(ok, j, jnp.asarray(obj.failure_penalty, j.dtype))
 
 
-def batch_value(metrics, obj: Objective, weights=None) -> jax.Array:
+def batch_value(metrics, obj: Objective, weights=None, smooth: bool = False) -> jax.Array:
   """() the mean of J over a batch, with each term's mean weighted by `weights` (n_terms,)
   in `TERMS[obj.kind]`'s order (None: ones, the mean of `per_rollout`). `weights` = a unit
   vector gives one term's mean, whose gradient is that term's: J = sum of the terms' means
-  + failure_penalty x the failed fraction (a constant)."""
-  parts, ok = safe_terms(metrics, obj)
+  + failure_penalty x the failed fraction (a constant). `smooth` ("constrained"): the
+  squared hinges kernel-smoothed over the batch (`smoothed_hinge`), an estimate of their
+  mean on new frames; False: the plain mean of `per_rollout`."""
+  parts, ok = safe_terms(metrics, obj, smooth)
   means = jnp.stack([jnp.mean(parts[k]) for k in TERMS[obj.kind]])
   w = jnp.ones_like(means) if weights is None else jnp.asarray(weights, means.dtype)
   return jnp.dot(w, means) + obj.failure_penalty * jnp.mean(1.0 - ok.astype(means.dtype))

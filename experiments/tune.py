@@ -2,32 +2,31 @@
 
   theta -> R_t -> impedance_gains (Eqs. 18-22) -> MJX rollouts -> J (`experiments.objective`)
 
-The TP-GMM is learned once (EM, `model.n_components`). R is parameterized without
-constraints (`tune.parameterization`, `tpgmm_jax.cost`):
-  "log_diag":   theta (6,), `R = diag(exp(theta))`;
-  "cholesky":   theta (6, 6), `R = L L^T`, `L = tril(theta, -1) + diag(exp(diag(theta)))`;
-  "time_basis": theta (J, 6), `R_t = diag(exp(Phi(t) theta))` with `Phi` J Bernstein
-                polynomials of time (`tune.n_basis`): the paper's "R^u shaped over time";
-                equal rows are a constant R,
-initialized at the config's `R = blockdiag(r diag(shape), ratio r diag(shape))`. The
-training objective is the mean of J over `tune.n_train_frames` rollouts with fixed frames,
-partners (they follow the learned reference, as in the `paper` run) and noise, so it is a
-deterministic function of theta; a failed rollout scores `objective.failure_penalty`.
+The TP-GMM is learned once (EM). R is parameterized without constraints
+(`tune.parameterization`, `tpgmm_jax.cost`): "log_diag" `R = diag(exp(theta))`, theta (6,);
+"cholesky" `R = L L^T`, `L = tril(theta, -1) + diag(exp(diag(theta)))`, theta (6, 6);
+"time_basis" `R_t = diag(exp(Phi(t) theta))`, theta (J, 6), `Phi` J Bernstein polynomials
+of time (`tune.n_basis`), the paper's "R^u shaped over time" (equal rows: a constant R).
+theta starts at the config's R (`tune.init = "config"`) or at the constant grid's best point
+on the training frames ("grid_best"). J is the mean over fixed frames, partners (they follow
+the learned reference, as in `paper`) and noise: deterministic in theta; a failed rollout
+scores `objective.failure_penalty`; `tune.smooth_constraints`: its squared hinges smoothed
+by a Gaussian kernel over the rollouts (`objective.smoothed_hinge`; the report's J is plain).
 
-Steps (a trust region on the optimizer's step): optax proposes `theta' = theta + s *
-update(grad)` with a trust factor s (initially 1). theta' is accepted when its objective is
-finite and not above theta's and no more of its rollouts fail; otherwise s is halved and a
-new step is proposed from theta. After an accepted step s doubles, up to 1. Each step costs
-one value-and-gradient evaluation (the candidate's, whose gradient is the next step's).
+Steps (a trust region): optax proposes `theta' = theta + s * update(grad)`, trust factor s
+(initially 1). theta' is accepted when its J is finite and not above theta's and no more of
+its rollouts fail; with a validation split (the last `tune.n_validation_frames` of the
+`tune.n_train_frames`; the gradient sees the others) also only when the validation frames' J
+(a forward pass) does not rise and no more of them fail: early stopping. Otherwise s halves
+and a new step is proposed from theta; after an accepted step s doubles, up to 1.
 
-Reported: the objective after each step, each term of J before and after, dJ_term/dlog R_ii
-at the initial R (what the tuner can move), and on `tune.n_heldout_frames` held-out frames
-the objective and figures of the tuned R, the initial R, the paper's `R = 0.01 I` and the
-constant grid `tune.grid_r` x `tune.grid_ratios` (its best point chosen on the training
-frames, as the tuned R is), with paired intervals of the tuned R's improvement over the
-paper's R and over the grid's best point (`experiments.tune_report`).
-
-A watchdog ends a run whose device call does not return within `tune.step_timeout` s.
+Reported: J and the validation J after each step, the rejected steps and why, each term of J
+before and after, dJ_term/dlog R_ii at the start, and on `tune.n_heldout_frames` held-out
+frames J and figures of the tuned R, the initial R, `R = 0.01 I` and the constant grid
+`tune.grid_r` x `tune.grid_ratios` (its best point chosen on every training frame, as the
+tuned R is), with paired intervals of the tuned R's improvement over `R = 0.01 I` and over
+the grid's best (`experiments.tune_report`). A watchdog ends a run whose device call does
+not return within `tune.step_timeout` s.
 """
 
 import dataclasses
@@ -44,8 +43,9 @@ import optax
 import sims
 import tpgmm_jax as tg
 from experiments import compiling, evaluation, memo, objective, pipeline, sharding, watchdog
+from experiments.config import ConfigError
 from experiments.tune_report import (  # noqa: F401  (paired_improvement: the tests')
-    batch_report, markdown, paired_improvement, summary, term_gradients)
+    batch_report, markdown, paired_improvement, summary, term_gradients, training_objective)
 
 PAPER_R = 0.01  # the paper's hand-set R = 0.01 I (Section VI)
 PARAMETERIZATIONS = ("log_diag", "cholesky", "time_basis")
@@ -118,9 +118,10 @@ def _optimizer(name: str, learning_rate: float):
 
 def make_tuner(ev: pipeline.Evaluator, *, parameterization: str, optimizer: str,
                learning_rate: float, n_devices: int, chunk_size: int | None = None,
-               fast_compile: bool = False, n_basis: int = 1) -> Tuner:
+               fast_compile: bool = False, n_basis: int = 1, smooth: bool = False) -> Tuner:
   """Builds the jitted pieces of a tuning run (see `Tuner`); `chunk_size`: rollouts vmapped
-  at once per device (None: all); `n_basis`: J of "time_basis"."""
+  at once per device (None: all); `n_basis`: J of "time_basis"; `smooth`: the training J's
+  hinges kernel-smoothed over the batch (`objective.batch_value`)."""
   mesh = sharding.batch_mesh(n_devices)
   opt = _optimizer(optimizer, learning_rate)
   basis = (tg.bernstein_basis(jnp.asarray(ev.times), n_basis)
@@ -142,7 +143,7 @@ def make_tuner(ev: pipeline.Evaluator, *, parameterization: str, optimizer: str,
 
   def loss(theta, model, batch, weights):
     m = figures(cost(theta), model, batch)
-    return objective.batch_value(m, ev.scoring, weights), m
+    return objective.batch_value(m, ev.scoring, weights, smooth), m
 
   jit = functools.partial(jax.jit, compiler_options=compiling.compiler_options(fast_compile))
   grad_fn = jit(jax.value_and_grad(loss, has_aux=True))
@@ -181,7 +182,8 @@ def tuner_for(ctx: pipeline.Context, times) -> tuple[pipeline.Evaluator, Tuner]:
     n_devices = pipeline.check_devices(tu.n_devices, "tune.n_devices")
     return ev, make_tuner(ev, parameterization=tu.parameterization, optimizer=tu.optimizer,
                           learning_rate=tu.learning_rate, n_devices=n_devices,
-                          n_basis=tu.n_basis, fast_compile=config.experiment.fast_compile)
+                          n_basis=tu.n_basis, fast_compile=config.experiment.fast_compile,
+                          smooth=tu.smooth_constraints)
   return _TUNERS.get((config, tuple(float(t) for t in times)), make)
 
 
@@ -191,7 +193,9 @@ def clear_tuners() -> None:
 
 
 class Setup(NamedTuple):
-  """Everything a tuning run computes before its first step (see `setup`)."""
+  """Everything a tuning run computes before its first step (see `setup`): the training
+  frames split into those the gradient sees (`train`) and the validation split (`validation`,
+  None when `tune.n_validation_frames` = 0), and the held-out test frames."""
 
   demos: object
   model: object
@@ -202,6 +206,7 @@ class Setup(NamedTuple):
   n_devices: int
   evaluator: pipeline.Evaluator
   tuner: Tuner
+  validation: Batch | None = None
 
 
 def setup(ctx: pipeline.Context, progress) -> Setup:
@@ -209,6 +214,11 @@ def setup(ctx: pipeline.Context, progress) -> Setup:
   joints and the tuner."""
   config, dtype, tu, ro = ctx.config, ctx.dtype, ctx.config.tune, ctx.config.rollout
   n_devices = pipeline.check_devices(tu.n_devices, "tune.n_devices")
+  n_fit = tu.n_train_frames - tu.n_validation_frames
+  if n_fit < 1:
+    raise ConfigError(f"tune.n_validation_frames: expected fewer than tune.n_train_frames = "
+                      f"{tu.n_train_frames} (the validation split is part of the training "
+                      f"frames), got {tu.n_validation_frames}")
   with progress.stage("demonstrations"):
     demos = pipeline.demonstrations(ctx)
   with progress.stage("model (loaded)" if config.model.path else "learning (EM)"):
@@ -230,8 +240,11 @@ def setup(ctx: pipeline.Context, progress) -> Setup:
   keys = jax.random.split(jax.random.fold_in(ctx.keys["rollouts"], 1), n)
   both = Batch(o, r, humans, keys, q0)
   part = lambda lo, hi: jax.tree.map(lambda a: a[lo:hi], both)  # noqa: E731
-  return Setup(demos, model, bool(info.converged), times, part(0, tu.n_train_frames),
-               part(tu.n_train_frames, n), n_devices, ev, tuner)
+  # The validation split: the last n_validation_frames of the training frames (drawn as they
+  # are; the held-out test frames come after them and are never seen before the report).
+  validation = part(n_fit, tu.n_train_frames) if tu.n_validation_frames else None
+  return Setup(demos, model, bool(info.converged), times, part(0, n_fit),
+               part(tu.n_train_frames, n), n_devices, ev, tuner, validation)
 
 
 @jax.jit
@@ -278,33 +291,56 @@ def _acceptable(cand: Step, cur: Step) -> bool:
           and cand.value <= cur.value and cand.n_failed <= cur.n_failed)
 
 
-def optimize(tuner: Tuner, cur: Step, model, train: Batch, steps: int, *, guard, bar=None
-             ) -> dict:
-  """`steps` trust-region steps from the evaluated `cur` (module docstring); returns the
-  run's record: the last accepted Step, objective and failure histories (steps + 1 entries,
-  [0] = cur's), the rejected steps and the seconds per step."""
+def validate(tuner: Tuner, theta, model, batch: Batch) -> tuple[float, int]:
+  """The objective (mean of J) on the validation frames at theta and their failed
+  rollouts: a forward pass (`Tuner.evaluate`), no gradient."""
+  m = tuner.evaluate(tuner.cost(theta), model, batch)
+  j = np.asarray(m["objective"], np.float64)
+  return float(np.mean(j)), int(np.sum(~np.asarray(objective.counts(m))))
+
+
+def optimize(tuner: Tuner, cur: Step, model, train: Batch, steps: int, *, guard, bar=None,
+             validation: Batch | None = None) -> dict:
+  """`steps` trust-region steps from the evaluated `cur` (module docstring); with
+  `validation` frames a step is accepted only if their objective does not rise either (and
+  no more of them fail). Returns the run's record: the last accepted Step, the objective,
+  failure and validation histories (steps + 1 entries, [0] = cur's; validation [] without
+  it), the rejected steps (with the reason: "train" or "validation") and the seconds per
+  step."""
   history, n_failed, seconds = [cur.value], [cur.n_failed], []
+  val = None if validation is None else validate(tuner, cur.theta, model, validation)
+  val_history = [] if val is None else [val[0]]
   rejected, scale = [], 1.0
   for k in range(steps):
     t0 = time.perf_counter()
     theta_c, state_c = tuner.propose(cur.theta, cur.opt_state, cur.grad, cur.value,
                                      jnp.asarray(scale, cur.theta.dtype), model, train)
     cand = evaluate_at(tuner, theta_c, state_c, model, train)
+    ok, reason, cand_val = _acceptable(cand, cur), "train", None
+    if ok and val is not None:  # the forward pass only where the training frames accept
+      cand_val = validate(tuner, cand.theta, model, validation)
+      ok = bool(np.isfinite(cand_val[0]) and cand_val[0] <= val[0] and cand_val[1] <= val[1])
+      reason = "validation"
     guard.kick()
     seconds.append(time.perf_counter() - t0)
-    if _acceptable(cand, cur):
-      cur, scale, note = cand, min(1.0, 2.0 * scale), ""
+    if ok:
+      cur, val, scale, note = cand, cand_val, min(1.0, 2.0 * scale), ""
     else:
       rejected.append({"step": k + 1, "objective": cand.value, "n_failed": cand.n_failed,
-                       "scale": scale})
+                       "scale": scale, "reason": reason,
+                       "validation_objective": None if cand_val is None else cand_val[0]})
       scale *= 0.5
-      note = f" (rejected: J {cand.value:.4g}, {cand.n_failed} failed; trust {scale:g})"
+      why = "" if cand_val is None else f", validation J {cand_val[0]:.4g}"
+      note = f" (rejected: J {cand.value:.4g}, {cand.n_failed} failed{why}; trust {scale:g})"
     history.append(cur.value)
     n_failed.append(cur.n_failed)
+    if val is not None:
+      val_history.append(val[0])
     if bar is not None:
-      bar.update(1, info=f"J {cur.value:.4g}{note}")
+      extra = "" if val is None else f", validation J {val[0]:.4g}"
+      bar.update(1, info=f"J {cur.value:.4g}{extra}{note}")
   return {"last": cur, "history": history, "n_failed": n_failed,
-          "rejected": rejected, "seconds": seconds}
+          "validation_history": val_history, "rejected": rejected, "seconds": seconds}
 
 
 def candidates(config, tuner: Tuner, theta0, theta, dtype) -> dict:
@@ -319,14 +355,17 @@ def candidates(config, tuner: Tuner, theta0, theta, dtype) -> dict:
 
 
 def grid_start(config, st: Setup, dtype) -> jax.Array:
-  """The parameters of the constant grid's best R on the training frames (`tune.init =
-  "grid_best"`: a grid search, then the gradient from its best point)."""
+  """The parameters of the constant grid's best R on the training frames, the validation
+  split included (`tune.init = "grid_best"`: a grid search, then the gradient from its best
+  point)."""
   tu = config.tune
   grid = {k: v for k, v in candidates(config, st.tuner, None, None, dtype).items()
           if k.startswith("grid_")}
   if not grid:
     raise ValueError("tune.init: 'grid_best' needs a constant grid (tune.grid_r)")
-  value = {k: float(np.mean(np.asarray(st.tuner.evaluate(r, st.model, st.train)["objective"])))
+  parts = [b for b in (st.train, st.validation) if b is not None]  # every training frame
+  value = {k: float(np.mean(np.concatenate([np.asarray(
+      st.tuner.evaluate(r, st.model, b)["objective"], np.float64) for b in parts])))
            for k, r in grid.items()}
   best = min(value, key=value.get)
   return params_from_diagonal(np.diag(np.asarray(grid[best], np.float64)), tu.parameterization,
@@ -363,13 +402,17 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
       jacobian_s = time.perf_counter() - t0
       guard.kick()
     with progress.bar("tune", tu.steps) as bar:
-      rec = optimize(st.tuner, first, st.model, st.train, tu.steps, guard=guard, bar=bar)
+      rec = optimize(st.tuner, first, st.model, st.train, tu.steps, guard=guard, bar=bar,
+                     validation=st.validation)
     cands = candidates(config, st.tuner, theta0, rec["last"].theta, dtype)
     report, heldout_j = {}, {}
+    parts = (("train", st.train), ("validation", st.validation), ("heldout", st.heldout))
     with progress.bar("evaluate R (train + held-out)", len(cands)) as bar:
       for name, cost in cands.items():
         report[name] = {}
-        for part, b in (("train", st.train), ("heldout", st.heldout)):
+        for part, b in parts:
+          if b is None:
+            continue
           m = st.tuner.evaluate(cost, st.model, b)
           report[name][part] = batch_report(m, scoring)
           if part == "heldout":

@@ -66,6 +66,15 @@ def term_gradients(jacobian, parameterization: str) -> dict:
   return out
 
 
+def training_objective(entry: dict) -> float:
+  """A candidate's mean J over every training frame, the validation split pooled in (`entry`:
+  name -> {"train", "validation" (optional), "heldout"} `batch_report`s): what the grid's
+  best point is chosen by, the data the tuner saw."""
+  parts = [entry[k] for k in ("train", "validation") if k in entry]
+  n = sum(p["n_rollouts"] for p in parts)
+  return float(sum(p["objective"] * p["n_rollouts"] for p in parts) / n)
+
+
 def _diagonal(cost: np.ndarray) -> np.ndarray:
   """(6,) of R, or (11, 6) of R_t at 11 evenly spaced control steps."""
   diag = np.diagonal(cost, axis1=-2, axis2=-1)
@@ -75,13 +84,16 @@ def _diagonal(cost: np.ndarray) -> np.ndarray:
 def summary(config, st, scoring, rec: dict, report: dict, heldout_j: dict, gradients: dict,
             cost_tuned: np.ndarray, **timings) -> dict:
   """A tuning run's metrics (`experiments.tune`'s module docstring) from its record `rec`
-  (`tune.optimize`), the candidates' `report` (name -> {train, heldout} `batch_report`),
+  (`tune.optimize`), the candidates' `report` (name -> {train, validation (with a validation
+  split), heldout} `batch_report`),
   their held-out J per rollout, dJ/dlog R per term at the start (`term_gradients`), the
   tuned R (6, 6) or R_t (T, 6, 6) and the timings (s) by name."""
   tu = config.tune
   grid = [k for k in report if k.startswith("grid_")]
-  # The grid's best R is chosen on the training frames, as the tuned one is.
-  grid_best = min(grid, key=lambda k: report[k]["train"]["objective"]) if grid else None
+  # The grid's best R is chosen on the training frames (the validation split included), as
+  # the tuned one is.
+  grid_best = min(grid, key=lambda k: training_objective(report[k])) if grid else None
+  val = rec.get("validation_history") or []
   seconds = rec["seconds"]
   metrics = {
       "n_components": config.model.n_components, "em_converged": st.em_converged,
@@ -90,6 +102,11 @@ def summary(config, st, scoring, rec: dict, report: dict, heldout_j: dict, gradi
       "objective": {"definition": objective.describe(scoring), **scoring._asdict()},
       "objective_history": rec["history"], "n_failed_history": rec["n_failed"],
       "rejected_steps": rec["rejected"], "n_rejected": len(rec["rejected"]),
+      "n_validation_frames": tu.n_validation_frames, "validation_history": val,
+      "validation_objective_before": val[0] if val else float("nan"),
+      "validation_objective_after": val[-1] if val else float("nan"),
+      "n_rejected_by_validation": sum(r.get("reason") == "validation"
+                                      for r in rec["rejected"]),
       **timings,
       "s_per_step": float(np.mean(seconds)) if seconds else float("nan"),
       "tune_s": float(np.sum(seconds)),
@@ -111,7 +128,11 @@ def summary(config, st, scoring, rec: dict, report: dict, heldout_j: dict, gradi
           paired_improvement(heldout_j["tuned"], heldout_j[grid_best]) if grid_best else {}),
       "heldout_improvement_of_grid_best_over_paper_r": (
           paired_improvement(heldout_j[grid_best], heldout_j["paper"]) if grid_best else {}),
+      "grid_best_train_objective": (training_objective(report[grid_best]) if grid_best
+                                    else float("nan")),
       "heldout_failed": {k: v["heldout"]["n_failed"] for k, v in report.items()},
+      "heldout_objective_per_rollout": {k: heldout_j[k].tolist() for k in
+                                        ("tuned", "paper", grid_best) if k in heldout_j},
       "tuned_r_diagonal": _diagonal(cost_tuned).tolist(),
       "evaluation": report,
   }

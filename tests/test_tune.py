@@ -86,8 +86,10 @@ def test_pipeline_gradient_matches_central_differences_on_the_wam():
 # The trust region, on a toy problem with the Tuner's interface (no simulation).
 
 
-def _toy_tuner(fail_beyond: float, learning_rate: float):
-  """A Tuner whose 'rollouts' are J = |theta - 1|^2, failing where theta[0] > fail_beyond."""
+def _toy_tuner(fail_beyond: float, learning_rate: float, validation_center: float = 1.0):
+  """A Tuner whose 'rollouts' are J = |theta - 1|^2, failing where theta[0] > fail_beyond;
+  its forward pass (`evaluate`, the validation frames') scores |theta - validation_center|^2
+  (a training optimum that does not generalize where validation_center != 1)."""
   import optax
   from experiments import tune
 
@@ -107,8 +109,13 @@ def _toy_tuner(fail_beyond: float, learning_rate: float):
     updates, state = opt.update(grad, state, theta)
     return optax.apply_updates(theta, jax.tree.map(lambda u: scale * u, updates)), state
 
-  return tune.Tuner(value_and_grad=value_and_grad, propose=propose, evaluate=None,
-                    cost=None, optimizer=opt)
+  @jax.jit
+  def evaluate(cost, model, batch):
+    j = jnp.sum((cost - validation_center) ** 2)
+    return {"objective": jnp.full(2, j), "finite": jnp.ones(2, bool), "ik_ok": jnp.ones(2, bool)}
+
+  return tune.Tuner(value_and_grad=value_and_grad, propose=propose, evaluate=evaluate,
+                    cost=lambda theta: theta, optimizer=opt)
 
 
 class _NoGuard:
@@ -130,6 +137,40 @@ def test_trust_region_rejects_steps_that_fail_rollouts_and_recovers():
   assert rec["rejected"][0]["n_failed"] == 2
   assert max(rec["n_failed"]) == 0  # no accepted point has a failed rollout
   assert h[-1] < 0.05 * h[0]
+
+
+def test_validation_frames_stop_the_steps_that_do_not_generalize():
+  from experiments import tune
+  # Training optimum theta = 1, validation optimum 0.4. SGD (lr 0.5) from 0 steps to 1:
+  # training J falls (2 -> 0) but validation J rises (0.32 -> 0.72): rejected, trust halved;
+  # 0.5 lowers both (0.5, 0.02): accepted; every later step towards 1 raises validation J.
+  tuner = _toy_tuner(fail_beyond=10.0, learning_rate=0.5, validation_center=0.4)
+  theta = jnp.zeros(2)
+  first = tune.evaluate_at(tuner, theta, tuner.optimizer.init(theta), None, None)
+  rec = tune.optimize(tuner, first, None, None, 4, guard=_NoGuard(), validation=jnp.zeros(2))
+  v = rec["validation_history"]
+  np.testing.assert_allclose(v, [0.32, 0.32, 0.02, 0.02, 0.02], rtol=1e-5)
+  np.testing.assert_allclose(rec["last"].theta, [0.5, 0.5], rtol=1e-6)
+  assert rec["history"][-1] == pytest.approx(0.5)
+  assert [(r["step"], r["reason"]) for r in rec["rejected"]] == [
+      (1, "validation"), (3, "validation"), (4, "validation")]
+  assert rec["rejected"][0]["validation_objective"] == pytest.approx(0.72, rel=1e-5)
+  # Without the split the same steps go on to the training optimum.
+  rec = tune.optimize(tuner, first, None, None, 4, guard=_NoGuard())
+  assert rec["validation_history"] == [] and not rec["rejected"]
+  np.testing.assert_allclose(rec["last"].theta, [1.0, 1.0], rtol=1e-6)
+
+
+def test_the_validation_split_is_part_of_the_training_frames():
+  from experiments import config as config_lib, pipeline, progress, tune
+  from experiments.config import ConfigError
+  config = config_lib.load("tune", WAM_TINY + ("tune.n_validation_frames=2",))[0]
+  with pytest.raises(ConfigError, match="tune.n_validation_frames"):
+    tune.setup(pipeline.resolve(config), progress.Progress(quiet=True))
+  report = {"train": {"objective": 1.0, "n_rollouts": 3},
+            "validation": {"objective": 2.0, "n_rollouts": 1},
+            "heldout": {"objective": 9.0, "n_rollouts": 5}}
+  assert tune.training_objective(report) == pytest.approx(1.25)  # never the held-out frames
 
 
 def test_objective_scores_failures_with_the_penalty_and_states_units():
@@ -170,6 +211,25 @@ def test_constrained_objective_is_the_effort_plus_squared_hinges():
   assert "felt mass / 4" in objective.describe(obj) and "0.005 m" in objective.describe(obj)
   with pytest.raises(ValueError, match="felt"):
     objective.per_rollout({k: v for k, v in m.items() if k != "felt_mass"}, obj)
+
+
+def test_smoothed_hinge_is_the_kernel_estimate_and_the_plain_hinge_in_the_limit():
+  from experiments import objective
+  x = jnp.array([-0.3, -0.1, 0.0, 0.05, 9.0])
+  ok = jnp.array([True, True, True, True, False])  # the failed lane sets no bandwidth
+  got = np.asarray(objective.smoothed_hinge(x, ok))
+  h = objective.SILVERMAN * np.std(np.asarray(x[:4]), ddof=1) * 4 ** -0.2
+  eps = np.linspace(-8.0, 8.0, 200001)  # E[max(0, x + h eps)^2] by quadrature
+  pdf = np.exp(-0.5 * eps ** 2) / np.sqrt(2 * np.pi)
+  want = [np.trapezoid(np.maximum(xi + h * eps, 0.0) ** 2 * pdf, eps) for xi in np.asarray(x)]
+  np.testing.assert_allclose(got, want, rtol=1e-4)
+  assert got[0] > 0.0  # a frame inside the budget still tells how close the batch comes
+  # One rollout (no spread) or equal figures: the plain squared hinge, finite gradients.
+  one = objective.smoothed_hinge(jnp.array([0.2]), jnp.array([True]))
+  assert float(one[0]) == pytest.approx(0.04)
+  same = lambda v: jnp.sum(objective.smoothed_hinge(v, jnp.ones(3, bool)))  # noqa: E731
+  g = np.asarray(jax.grad(same)(jnp.full(3, -0.1)))
+  assert np.all(np.isfinite(g)) and float(same(jnp.full(3, -0.1))) == 0.0
 
 
 def test_felt_mass_is_averaged_over_the_carry():
