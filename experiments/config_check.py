@@ -94,6 +94,25 @@ def check_consistency(config: Config) -> Config:
   if lag and (len(lag) != 2 or lag[0] > lag[1]):
     raise ConfigError(f"rollout.partner_lag: expected [] or [lo, hi] with lo <= hi (s), got "
                       f"{list(lag)}")
+  ro = config.rollout
+  moving = {"control.phase": config.control.phase != "time", "rollout.partner_tempo":
+            bool(ro.partner_tempo), "rollout.partner_pause": bool(ro.partner_pause),
+            "rollout.target_shift": bool(ro.target_shift)}
+  if config.experiment.kind in ("sweep", "tune"):
+    for key, on in moving.items():
+      if on:
+        raise ConfigError(f"{key}: the {config.experiment.kind} kind runs time-driven partners "
+                          "at the demonstrations' tempo and fixed frames; it is read by the "
+                          "reproduce kind and `python -m experiments.phase_study`")
+  for key, value, n in (("rollout.partner_tempo", ro.partner_tempo, (2,)),
+                        ("rollout.partner_pause", ro.partner_pause, (2,)),
+                        ("rollout.target_shift", ro.target_shift, (2, 3))):
+    if value and len(value) not in n:
+      raise ConfigError(f"{key}: expected [] or {' or '.join(map(str, n))} values, got "
+                        f"{list(value)}")
+  if ro.partner_tempo and not 0 < ro.partner_tempo[0] <= ro.partner_tempo[1]:
+    raise ConfigError(f"rollout.partner_tempo: expected [lo, hi] with 0 < lo <= hi, got "
+                      f"{list(ro.partner_tempo)}")
   if config.model.path and config.experiment.kind == "sweep":
     raise ConfigError("model.path: not used by sweeps (they fit every K of sweep.n_components)")
   if config.rollout.control_dt < config.rollout.physics_dt:

@@ -120,8 +120,8 @@ class ControlConfig:
                                 "unit mass; 1: the robot may cancel a push, never push back)",
                                 lo=0.0, lo_open=True)
   phase: str = opt("time", "what drives the reproduction: time (GMR on t, the paper) | hsmm "
-                   "(each control step's reference and gains from the TP-HSMM forward "
-                   "variable updated on the sensed x, xd, f; experiments.phase_study, docs/hsmm.md)",
+                   "(each control step's reference and gains at the phase the partner's "
+                   "force implies, the TP-HSMM's durations on its clock; docs/hsmm.md)",
                    choices=("time", "hsmm"))
   hsmm_beta: float = opt(0.0, "hsmm: temper of the observation term [0-1] (0: none, the "
                          "phase follows the partner's force alone; the robot's own x, xd "

@@ -13,10 +13,14 @@ during the carry (`rollout.target_shift`, `target_shift_time`, `target_shift_dur
                                           per control step)
   partners(config, humans, key)           the partners at their drawn tempo, pause and with
                                           the target's move
-  report(...)                             per rollout: the phase estimate against the
+  progress_error(times, tau, humans)      per rollout: the phase estimate against the
                                           partner's true progress
+  run_controllers(config, env, ...)       what the reproduce kind simulates: the gains (moved
+                                          frames) and, for hsmm, the controllers
 
-`experiments.phase_study` compares the two modes on one config's frames and partners.
+`experiments.simulate.run` applies `partners` and extends the rollouts until the slowest
+partner lets go (`horizon`, `hold_last`); `experiments.phase_study` compares the two modes on
+one config's frames and partners.
 """
 
 import jax
@@ -91,10 +95,22 @@ def gain_options(config) -> tuple:
           ("force_gain_bound", float(c.force_gain_bound)), ("feedforward", bool(c.feedforward)))
 
 
-def online(config, hsmm: TPHSMM, a, b, b_shift, cost, times, dtype, path) -> sims_phase.Online:
-  """B phase-driven controllers for frames A (B, P, D, D), b (B, P, D) moving by b_shift;
-  path (B, T, 3, d): the time-driven references at the start frames
-  (`online.path_from_reference`)."""
+def paths(config, model: tg.TPGMM, a, b, times, dtype) -> jax.Array:
+  """(B, T, 3, d) the time-driven references' paths (`control.reference`) for frames
+  A (B, P, D, D), b (B, P, D) (`online.path_from_reference`)."""
+  c = config.control
+  t = jnp.asarray(times, dtype)
+  floor = reference_floor(tuple(c.cov_floor))
+
+  def one(a1, b1):
+    return online_lib.path_from_reference(tg.time_reference(
+        tg.product(model, a1, b1), t, config.rollout.control_dt, c.reference, floor))
+
+  return jax.jit(jax.vmap(one))(jnp.asarray(a, dtype), jnp.asarray(b, dtype))
+
+
+def online(config, hsmm: TPHSMM, a, b, b_shift, cost, times, dtype) -> sims_phase.Online:
+  """B phase-driven controllers for frames A (B, P, D, D), b (B, P, D) moving by b_shift."""
   ro, c = config.rollout, config.control
   n = a.shape[0]
   d = (a.shape[-1] - 1) // 3
@@ -109,7 +125,8 @@ def online(config, hsmm: TPHSMM, a, b, b_shift, cost, times, dtype, path) -> sim
       lead_mask=f(np.broadcast_to(lead_mask(d), (n, d))), r=rep(cost),
       beta=rep(c.hsmm_beta), dt=rep(dt), omega=rep(c.hsmm_bandwidth), rho_max=rep(2.0),
       stiffness=rep(c.hsmm_partner_stiffness), v0=rep(c.hsmm_v0), t_end=rep(float(times[-1])),
-      path=f(path))
+      path=paths(config, hsmm.gmm, a, b, times, dtype),
+      path_moved=paths(config, hsmm.gmm, a, np.asarray(b) + np.asarray(b_shift), times, dtype))
   tempo = ro.partner_tempo or (1.0, 1.0)
   return sims_phase.Online(model=pm, t0=rep(float(times[0])),
                            d_max=d_max(hsmm, min(tempo)), obs_dims=tuple(range(1, 1 + 3 * d)),
@@ -202,3 +219,29 @@ def hold_last(gains, n_t: int):
     extra = n_t - v.shape[1]
     return jnp.concatenate([v, jnp.repeat(v[:, -1:], extra, axis=1)], axis=1) if extra else v
   return jax.tree.map(pad, gains)
+
+
+def run_controllers(config, env, model: tg.TPGMM, X, demos, rep: tg.Reproduction, frames, cost,
+                    times):
+  """What the `reproduce` kind simulates for `control.phase` and `rollout.target_shift`.
+
+  Args:
+    rep: the time-driven reproduction of the 1 + B frame sets `frames` (A, b).
+    cost: (2d, 2d) R.
+
+  Returns:
+    (gains (1 + B, T leading): `rep.gains`, or the product per control step when the target
+    moves (`moving_gains`); online: None, or the phase-driven controllers
+    (`sims.phase.Online`, 1 + B leading) when `control.phase = hsmm`).
+  """
+  a, b = (np.asarray(x) for x in frames)
+  d, dtype = env.dim, env.dtype
+  shift = target_shift(config, b, d)
+  gains = rep.gains
+  if config.rollout.target_shift:
+    check_reach(env, b[:, 1, 1:1 + d], shift[:, 1, 1:1 + d], config.rollout.target_shift)
+    gains = moving_gains(config, model, a, b, shift, jnp.asarray(cost, dtype), times, dtype)
+  if config.control.phase != "hsmm":
+    return gains, None
+  hsmm = fit_hsmm(model, X, demos, config.rollout.control_dt)
+  return gains, online(config, hsmm, a, b, shift, cost, times, dtype)

@@ -23,7 +23,6 @@ from experiments import pipeline, simulate
 from experiments.phase import (check_reach, fit_hsmm, hold_last, horizon, moving_gains, online,
                                partners, progress_error, target_shift)
 from sims import phase as sims_phase
-from tpgmm_jax import online as online_lib
 
 CONDITIONS = {  # name -> rollout overrides
     "tempo_1": {"partner_tempo": (1.0, 1.0)},
@@ -73,7 +72,6 @@ def study(config, out_dir, conditions=None, n_frames=None) -> dict:
   keys = jax.random.split(jax.random.fold_in(ctx.keys["rollouts"], 7), n_new)
   tasks = pipeline.tasks(origins[1:], rotations[1:], dtype)
   d = env.dim
-  path = jax.vmap(online_lib.path_from_reference)(jax.tree.map(lambda v: v[1:], rep.reference))
   slowest = min(min(o.get("partner_tempo", (1.0,))) for o in conditions.values())
   lanes_time, lanes_online, lanes_h, names = [], [], [], []
   for name, over in conditions.items():
@@ -86,7 +84,7 @@ def study(config, out_dir, conditions=None, n_frames=None) -> dict:
     cfg_o = dataclasses.replace(cfg, rollout=dataclasses.replace(cfg.rollout,
                                                                  partner_tempo=(slowest, 1.0)))
     lanes_time.append(g._replace(riccati=None, converged=None))
-    lanes_online.append(online(cfg_o, hsmm, a_new, b_new, shift, cost, times, dtype, path))
+    lanes_online.append(online(cfg_o, hsmm, a_new, b_new, shift, cost, times, dtype))
     lanes_h.append(h)
     names.append(name)
   cat = lambda xs: jax.tree.map(lambda *v: jnp.concatenate(v), *xs)  # noqa: E731

@@ -24,7 +24,7 @@ import sims
 import tpgmm_jax as tg
 from experiments import data as data_lib
 from experiments import frames as frames_lib
-from experiments import paper_checks, pipeline, saved, simulate
+from experiments import paper_checks, phase, pipeline, saved, simulate
 from experiments import world as world_lib
 from sims import payload, robots, stability
 
@@ -168,8 +168,12 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   gains = rep.gains
   nominal_gains = jax.tree.map(lambda a: np.asarray(a[0]), gains)
   saved.save(Path(out_dir) / saved.FILENAME, demos, model, info, bic, times, nominal_gains)
+  sim_gains, online = phase.run_controllers(config, env, model, X, demos, rep,
+                                            (fr.A, fr.b), pipeline.cost_matrix(c.r, c.ratio,
+                                                                               c.shape), times)
   with progress.stage("simulation (compile and run)"):
-    sim = simulate.run(config, env, origins, rotations, times, gains, ctx.keys["rollouts"])
+    sim = simulate.run(config, env, origins, rotations, times, sim_gains, ctx.keys["rollouts"],
+                       online)
 
   good = good_gains(gains)
   n_good = int(good.sum())

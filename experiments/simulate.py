@@ -20,7 +20,8 @@ import numpy as np
 
 import sims
 from sims import lanes, robots
-from experiments import compiling, pipeline
+from sims import phase as sims_phase
+from experiments import compiling, phase, pipeline
 from experiments.config import Config, ConfigError
 
 
@@ -102,10 +103,13 @@ def humans(config: Config, env, key: jax.Array, n_new: int, duration: float, hei
   return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), sampled, stacked), axes
 
 
-def run(config: Config, env, origins, rotations, times, gains, key) -> SimResult:
+def run(config: Config, env, origins, rotations, times, gains, key, online=None) -> SimResult:
   """Rollouts on `env` for frames (1 + B, P, d) / (1 + B, P, d, d) (index 0: nominal; frames
   0 and 1 the start and target) and gains with the same leading axis; see the module
-  docstring."""
+  docstring. The partners carry at `rollout.partner_tempo`, pause and see the target move
+  (`experiments.phase.partners`); the rollouts last until the slowest lets go (the metrics
+  cover the whole rollout, the views the demonstrations' T steps). `online`: the
+  phase-driven controllers (`sims.phase.Online`, 1 + B leading) of `control.phase = hsmm`."""
   n_new = len(origins) - 1
   duration = float(times[-1])
   heights = sims.human.reference_height(np.asarray(gains.reference), origins[:, 0],
@@ -117,20 +121,31 @@ def run(config: Config, env, origins, rotations, times, gains, key) -> SimResult
   n_push = min(config.perturbation.n_frames, n_new) if axes else 0
   human = jax.tree.map(lambda *xs: jnp.concatenate(xs), human,
                        *[_pushed(config, human, n_push, a, duration) for a in axes])
+  base = human
+  human = phase.partners(config, human, jax.random.fold_in(key, 11))
   lane = np.concatenate([np.arange(1, n_new + 1), np.zeros(1 + len(axes), int)]
                         + [np.arange(1, n_push + 1)] * len(axes))
   task = pipeline.tasks(origins[lane], rotations[lane], env.dtype)
   g = jax.tree.map(lambda a: a[lane], gains)._replace(riccati=None, converged=None)
+  g = phase.hold_last(g, phase.horizon(times, base, human, config.rollout.control_dt))
   keys = jax.random.split(jax.random.fold_in(key, 1), n_base)
   keys = jnp.concatenate([keys] + [keys[:n_push]] * len(axes))
   options = compiling.compiler_options(config.experiment.fast_compile)
   try:  # the frames were checked (pipeline.check_reach); this is any other input problem
-    res = sims.rollout_batch(env, g, task, human, keys, compiler_options=options,
-                             finite_gains=False)
+    if online is None:
+      res = sims.rollout_batch(env, g, task, human, keys, compiler_options=options,
+                               finite_gains=False)
+    else:
+      on = dataclasses.replace(online, model=jax.tree.map(lambda a: a[lane], online.model),
+                               t0=online.t0[lane])
+      res = sims_phase.rollout_batch(env, g, task, human, keys, on, compiler_options=options)
   except ValueError as e:
     raise ConfigError(f"rollout: {e}") from None
-  traj = jax.tree.map(np.asarray, res.traj)
-  return SimResult(**lanes.views(traj, res.metrics, g.reference, human, n_new=n_new,
+  # the views over the demonstrations' T steps (the metrics: the whole, longer rollout)
+  n_t = len(times)
+  traj = jax.tree.map(lambda a: np.asarray(a)[:, :n_t], res.traj)
+  ref = (g.reference if online is None else res.online.gains.reference)[:, :n_t]
+  return SimResult(**lanes.views(traj, res.metrics, ref, human, n_new=n_new,
                                  axes=axes, n_push=n_push, n_sample=config.record.n_sample))
 
 

@@ -74,10 +74,12 @@ def _planar_phase_model(model, a, b, b_shift, times, dt=0.01):
   k = model.means.shape[0]
   hs = TPHSMM(model, jnp.full(k, 1.0 / k, F64), jnp.full((k, k), 1.0 / k, F64),
               jnp.full(k, 10.0, F64), jnp.zeros(k, F64), jnp.ones(k, F64))
-  ref = tg.time_reference(tg.product(model, a, b), times, dt, "smooth", (4e-6, 1e-2))
+  ref, moved = (tg.time_reference(tg.product(model, a, bb), times, dt, "smooth", (4e-6, 1e-2))
+                for bb in (b, b + b_shift))
   return online.PhaseModel(hs, a, b, b_shift, 2.0, 0.5, online.state_onsets(hs, dt),
                            0.5, jnp.asarray([1.0, 0.0], F64), jnp.eye(4, dtype=F64), 0.0, dt,
-                           3.0, 2.0, 300.0, 0.05, times[-1], online.path_from_reference(ref)), ref
+                           3.0, 2.0, 300.0, 0.05, times[-1], online.path_from_reference(ref),
+                           online.path_from_reference(moved)), ref
 
 
 def test_phase_reference_reads_the_time_path_and_moves_with_the_frames(planar_model):
@@ -110,13 +112,14 @@ def test_phase_reference_reads_the_time_path_and_moves_with_the_frames(planar_mo
   np.testing.assert_allclose(state[2:4], fd[:2], rtol=1e-5, atol=1e-7)
   np.testing.assert_allclose(rrate[2:4], fd[2:4], rtol=1e-4, atol=1e-6)
   np.testing.assert_allclose(rrate[4:], fd[4:], rtol=1e-5, atol=1e-6)
-  # after the move: the position is the path plus GMR's move with the target frame
+  # after the move: the time-driven path of the moved frames
   t = jnp.asarray(3.0, F64)
   state = online.phase_reference(pm, tau, rate, t)[0]
-  moved = tg.gmr_trajectory(tg.product(model, a, b + shift), tau[None])[0][0, :2]
-  still = tg.gmr_trajectory(tg.product(model, a, b), tau[None])[0][0, :2]
-  np.testing.assert_allclose(state[:2], ref.state[i, :2] + moved - still, atol=1e-12)
-  assert float(jnp.linalg.norm(moved - still)) > 0.01
+  moved = tg.time_reference(tg.product(model, a, b + shift), times, 0.01, "smooth",
+                            (4e-6, 1e-2)).state[i]
+  np.testing.assert_allclose(state[:2], moved[:2], atol=1e-12)
+  np.testing.assert_allclose(state[2:4], rate * moved[2:4], atol=1e-12)
+  assert float(jnp.linalg.norm(moved[:2] - ref.state[i, :2])) > 0.01
 
 
 def test_path_chord_is_the_mean_velocity_around_the_phase(planar_model):
@@ -171,7 +174,7 @@ def _chain():
   pm = online.PhaseModel(hs, jnp.tile(jnp.eye(7, dtype=F64), (1, 1, 1)), jnp.zeros((1, 7), F64),
                          jnp.zeros((1, 7), F64), 0.0, 0.0, online.state_onsets(hs, dt),
                          0.5, jnp.ones(2, F64), jnp.eye(4, dtype=F64), 0.0, dt, 3.0, 2.0,
-                         300.0, 0.05, 10.0,
+                         300.0, 0.05, 10.0, jnp.zeros((1001, 3, 2), F64),
                          jnp.zeros((1001, 3, 2), F64))
   return hs, pm
 
@@ -295,10 +298,8 @@ def test_hsmm_rollout_on_the_planar_robot_follows_a_slow_partner(planar_model):
   hum = human_lib.with_tempo(hum, jnp.asarray([0.7, 0.7], F64))
   tasks = sims.Task(o[:, 0], r[:, 0], o[:, 1], r[:, 1])
   keys = jax.random.split(jax.random.PRNGKey(2), 2)
-  path = jax.vmap(online.path_from_reference)(jax.vmap(lambda a1, b1: tg.time_reference(
-      tg.product(model, a1, b1), jnp.asarray(times), dt, "smooth", (4e-6, 1e-2)))(a, b))
   on = phase_lib.online(cfg, hs, np.asarray(a), np.asarray(b), np.zeros(np.shape(b)), cost,
-                        times, F64, path)
+                        times, F64)
   res_t = sims.rollout_batch(env, g, tasks, hum, keys, compiler_options=sims.FAST_COMPILE)
   res_h = sims_phase.rollout_batch(env, g, tasks, hum, keys, on,
                                    compiler_options=sims.FAST_COMPILE)
@@ -324,6 +325,7 @@ class _Control:
   hsmm_partner_stiffness: float = 300.0
   hsmm_v0: float = 0.05
   hsmm_window: float = 0.5
+  reference: str = "smooth"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -358,6 +360,32 @@ def test_phase_study_runs_both_modes_on_the_same_frames_and_partners(tmp_path):
       assert c[mode]["n_not_finite"] == 0 and c[mode]["n"] == 2
       assert c[mode]["mean_placement_error"] < 0.03
     assert max(c["per_rollout"]["phase_rms_s"]) < 0.5
-    assert max(c["per_rollout"]["time_phase_rms_s"]) == 0.0  # tempo 1: the clock is the truth
+    assert max(c["per_rollout"]["time_phase_rms_s"]) < 1e-5  # tempo 1: the clock is the truth
   assert json.loads((tmp_path / "metrics.json").read_text())["config"]["n_frames"] == 2
   assert (tmp_path / "phase.png").exists() and (tmp_path / "phase.npz").exists()
+
+
+def test_phase_keys_are_checked_and_refused_where_not_read():
+  from experiments import config as config_lib
+  from experiments.config import ConfigError
+  config_lib.load("paper", ("control.phase=hsmm", "rollout.partner_tempo=[0.7, 0.75]",
+                            "rollout.target_shift=[0, 0.1, 0]"))
+  for kind, sets, words in (
+      ("paper", ("rollout.partner_tempo=[0.7]",), "rollout.partner_tempo: expected [] or 2"),
+      ("paper", ("rollout.partner_tempo=[0.8, 0.7]",), "0 < lo <= hi"),
+      ("sweep", ("control.phase=hsmm",), "control.phase: the sweep kind runs time-driven"),
+      ("tune", ("rollout.target_shift=[0, 0.1, 0]",), "rollout.target_shift: the tune kind")):
+    with pytest.raises(ConfigError, match=words.replace("[", r"\[").replace("]", r"\]")):
+      config_lib.load(kind, sets)
+
+
+@pytest.mark.slow  # about 50 s on the 2-core VM; `python -m pytest -m slow` runs it
+def test_reproduce_runs_phase_driven_with_slow_partners():
+  """`control.phase = hsmm` in the reproduce kind (arm3, small): the rollouts last until the
+  slow partners let go, every one finite, placed within 3 cm."""
+  import experiments
+  sets = ["rollout.robot=arm3", "rollout.n_rollouts=2", "perturbation.n_frames=1",
+          "record.enabled=false", "control.phase=hsmm", "rollout.partner_tempo=[0.7, 0.75]"]
+  m = experiments.run("quickstart", overrides=sets)
+  assert m["rollouts_not_finite"] == 0 and m["n_rollouts"] == 2
+  assert m["placement_error"]["max"] < 0.03

@@ -15,10 +15,11 @@ Per control step t (`phase_step`, one pure function of one instance; scan it, vm
   forward        = `hsmm.warped_forward_step` on the demonstrations' clock advanced as tau is
                    (durations stretch with the tempo); with beta > 0 it weighs beta log N_i(zeta)
                    and its phase (`forward_phase`) minus tau adds to the next lead
-  zetabar, Sigma = `phase_reference`: the time-driven path x(tau) (`path_at`) plus GMR's
-                   position move with the frames, GMR's force (horizontally times rho) and
-                   covariance at tau (Eqs. (10)-(15)); velocity and rates the exact total
-                   derivatives along (tau + r s, t + s), so c of Eq. (22) has no position row
+  zetabar, Sigma = `phase_reference`: the time-driven paths of the frames before and after
+                   their move read at tau (`path_at`) and blended by the part of the move done,
+                   GMR's force (horizontally times rho) and covariance at tau (Eqs.
+                   (10)-(15)); velocity and rates the total derivatives along (tau + r s,
+                   t + s), so c of Eq. (22) has no position row
   gains          = impedance_gains(zetabar, Sigma, R) for that step (Eqs. (18)-(22), one CARE)
 
 At tau = t with the frames at rest the reference is the time-driven one. With moving frames
@@ -103,6 +104,8 @@ class PhaseModel(NamedTuple):
     path: (T, 3, d) the time-driven reference's positions and their first and second time
       derivatives `[x; x'; x'']` for the frames at the start, on the control times ending at
       t_end (`reproduction.time_reference`; `path_from_reference`): the phase reads it at tau.
+    path_moved: (T, 3, d) the same for the frames at the end of their move, `b + b_shift`
+      (`path` when they do not move).
   """
 
   hsmm: hsmm_lib.TPHSMM
@@ -123,6 +126,7 @@ class PhaseModel(NamedTuple):
   v0: jax.Array
   t_end: jax.Array
   path: jax.Array
+  path_moved: jax.Array
 
 
 class PhaseState(NamedTuple):
@@ -225,13 +229,15 @@ def path_chord(pm: PhaseModel, tau) -> jax.Array:
   return (path_at(pm, hi)[0] - path_at(pm, lo)[0]) / jnp.maximum(hi - lo, pm.dt)
 
 
-def path_at(pm: PhaseModel, tau) -> jax.Array:
-  """(3, d) `pm.path` at the phase tau, linear between control times (held beyond them)."""
-  n = pm.path.shape[0]
+def path_at(pm: PhaseModel, tau, path=None) -> jax.Array:
+  """(3, d) `path` (default `pm.path`) at the phase tau, linear between control times (held
+  beyond them)."""
+  path = pm.path if path is None else path
+  n = path.shape[0]
   s = jnp.clip((tau - pm.t_end) / pm.dt + (n - 1), 0.0, n - 1.0)
   i = jnp.minimum(jnp.floor(s), n - 2).astype(jnp.int32)
   w = s - i
-  return (1.0 - w) * pm.path[i] + w * pm.path[i + 1]
+  return (1.0 - w) * path[i] + w * path[i + 1]
 
 
 def _gmr_at(gmm: GMM, tau):
@@ -243,33 +249,39 @@ def phase_reference(pm: PhaseModel, tau, rate, t, tempo=1.0):
   """The reference of a control step at the phase tau, run at `rate` (demonstrations' s per
   s), with the frames as they are at t, for a partner at `tempo` (module docstring).
 
-  The position is the time-driven path read at tau (`path_at`) plus the move of GMR's
-  position mean the frames' move makes, `X(tau; b_t) - X(tau; b_0)` (Eqs. (6)-(13); 0 while
-  the frames are at the start); the force and the covariance are GMR's at tau for the frames
-  at t, its horizontal components (`lead_mask`) times the tempo: the demonstrated partners
-  trailed the teacher, and a trailing partner's force grows with the carry's speed. Its rates
-  are exact total derivatives along `(tau + rate s, t + s)` (`jax.jvp`), so the velocity is
-  the position's derivative and c of Eq. (22) has no position row.
+  The position blends the time-driven paths of the frames at the start and at the end of
+  their move by the part of the move done, `x = x_0(tau) + s(t) (x_1(tau) - x_0(tau))`
+  (`path_at`, `shift_fraction`): both are smooth paths, so the blend is (GMR's raw position
+  is not: its difference between two frame sets jumps where components hand over). Velocity
+  and acceleration are its total derivatives along `(tau + rate s, t + s)`, so c of Eq. (22)
+  has no position row. The force and the covariance are GMR's at tau for the frames at t,
+  the force's horizontal components (`lead_mask`) times the tempo: the demonstrated partners
+  trailed the teacher, and a trailing partner's force grows with the carry's speed.
 
   Returns:
     (state (3 d,) `[x; xd; f]`, rate (3 d,) `[xd; xdd; fd]`, covariance (3 d, 3 d)).
   """
   d = pm.path.shape[-1]
-  gmm0 = product(pm.hsmm.gmm, pm.a, pm.b)
+  one = jnp.ones_like(t)
 
-  def moved(s):  # [X(tau'; b_t') - X(tau'; b_0); F(tau'; b_t')] at tau' = tau + rate s, t' = t + s
-    b_t = frames_at(pm.b, pm.b_shift, t + s, pm.shift_time, pm.shift_duration)
-    at = tau + rate * s
-    m = _gmr_at(product(pm.hsmm.gmm, pm.a, b_t), at)[0]
-    return jnp.concatenate([m[:d] - _gmr_at(gmm0, at)[0][:d], m[2 * d:]])
+  def part(s):
+    return shift_fraction(t + s, pm.shift_time, pm.shift_duration)
 
-  zero, one = jnp.zeros_like(tau), jnp.ones_like(tau)
-  (h0, h1), (_, h2) = jax.jvp(lambda s: jax.jvp(moved, (s,), (one,)), (zero,), (one,))
-  x, xd, xdd = path_at(pm, tau)
-  vel = rate * xd + h1[:d]
+  (f0, f1), (_, f2) = jax.jvp(lambda s: jax.jvp(part, (s,), (one,)), (0.0 * t,), (one,))
+  p0 = path_at(pm, tau)
+  dp = path_at(pm, tau, pm.path_moved) - p0
+  x = p0[0] + f0 * dp[0]
+  vel = rate * (p0[1] + f0 * dp[1]) + f1 * dp[0]
+  acc = rate * rate * (p0[2] + f0 * dp[2]) + 2.0 * rate * f1 * dp[1] + f2 * dp[0]
+
+  def force(s):  # F(tau + rate s; b_{t + s})
+    b_s = frames_at(pm.b, pm.b_shift, t + s, pm.shift_time, pm.shift_duration)
+    return _gmr_at(product(pm.hsmm.gmm, pm.a, b_s), tau + rate * s)[0][2 * d:]
+
+  f, fd = jax.jvp(force, (0.0 * t,), (one,))
   scale = 1.0 + pm.lead_mask * (tempo - 1.0)
-  state = jnp.concatenate([x + h0[:d], vel, scale * h0[d:]])
-  ref_rate = jnp.concatenate([vel, rate * rate * xdd + h2[:d], scale * h1[d:]])
+  state = jnp.concatenate([x, vel, scale * f])
+  ref_rate = jnp.concatenate([vel, acc, scale * fd])
   b_t = frames_at(pm.b, pm.b_shift, t, pm.shift_time, pm.shift_duration)
   return state, ref_rate, _gmr_at(product(pm.hsmm.gmm, pm.a, b_t), tau)[1]
 
@@ -294,6 +306,7 @@ def phase_step(pm: PhaseModel, ps: PhaseState, zeta, t, obs_dims, **gain_options
     (PhaseState, ImpedanceGains of the step (no T axis), PhaseInfo).
   """
   d = pm.path.shape[-1]
+  t = jnp.asarray(t, pm.a.dtype)  # the loop's clock may be wider than the model
   b_t = frames_at(pm.b, pm.b_shift, t, pm.shift_time, pm.shift_duration)
   gmm = product(pm.hsmm.gmm, pm.a, b_t)
   xi = jnp.concatenate([jnp.reshape(t, (1,)).astype(zeta.dtype), zeta])

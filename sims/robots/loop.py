@@ -312,7 +312,7 @@ def rollout(robot, env, gains: ImpedanceGains, task, human: human_lib.HumanParam
     g = _cast(g._replace(riccati=None), dtype)
     body = lambda c, sub: physics_step(c, sub, g, t0, key_t)  # noqa: E731
     carry, s = jax.lax.scan(body, oc.inner, jnp.arange(env.n_sub))
-    zeta = jnp.concatenate([s.x[-1], s.xd[-1], s.f[-1]])
+    zeta = jnp.concatenate([s.x[-1], s.xd[-1], s.f[-1]]).astype(oc.zeta.dtype)
     zeta = jnp.where(carry.ok, zeta, oc.zeta)
     return OnlineCarry(carry, ctrl, zeta), (carry.rec, OnlineRecord(g, info))
 
