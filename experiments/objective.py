@@ -11,8 +11,7 @@ Two problems (`objective.kind`), per rollout, each term unitless:
     + E_robot / (T_d s_accel^2)        the robot's RMS command u, m/s^2
 
 "constrained": the person's effort under a tracking budget and a felt-mass bound (the
-paper's Section V trade-off posed as a researcher would: make the carry easy for the
-person while the robot still follows the demonstrations and never feels heavy),
+paper's Section V trade-off, docs/tuning.md),
 
   J = E_human / (T_d s_force^2)
     + w [max(0, e_track / b_track - 1)^2 + max(0, e_release / b_place - 1)^2
@@ -21,9 +20,8 @@ person while the robot still follows the demonstrations and never feels heavy),
 with `m_felt` the largest, over the axes, of the mean felt mass `1 / (1 - K^F_ii)` while
 the partner holds the object (`felt_mass_carrying`) and `e_release` the controller's share
 of the placement error (|x - xbar| at the release). The squared hinges are the quadratic
-penalty of the constraints (0 where they hold, smooth at the bound). The tuner may estimate
-their mean on new frames by a Gaussian kernel over the batch instead (`smoothed_hinge`,
-`batch_value(smooth=True)`): a few frames inside a budget then still tell how close they come.
+penalty of the constraints (0 where they hold, smooth at the bound); the tuner may take their
+kernel estimate over the batch instead (`smoothed_hinge`, `batch_value(smooth=True)`).
 
 `E_human = int |f_h|^2 dt` (N^2 s) and `E_robot = int |u|^2 dt` (m^2/s^3) are the rollout
 metrics of `sims`, `T_d` (s) the rollout's duration. The reference's own miss of the target

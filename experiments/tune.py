@@ -46,6 +46,7 @@ from experiments import compiling, evaluation, memo, objective, pipeline, shardi
 from experiments.config import ConfigError
 from experiments.tune_report import (  # noqa: F401  (paired_improvement: the tests')
     batch_report, markdown, paired_improvement, summary, term_gradients, training_objective)
+from experiments.tune_steps import Step, evaluate_at, optimize, validate  # noqa: F401
 
 PAPER_R = 0.01  # the paper's hand-set R = 0.01 I (Section VI)
 PARAMETERIZATIONS = ("log_diag", "cholesky", "time_basis")
@@ -261,86 +262,6 @@ def initial_params(config) -> tuple[np.ndarray, jax.Array]:
   diag0 = np.diag(tg.r_blockdiag(c.r, c.ratio, c.shape))
   return diag0, params_from_diagonal(diag0, tu.parameterization,
                                      jnp.dtype(config.experiment.dtype), tu.n_basis)
-
-
-class Step(NamedTuple):
-  """The host's view of one evaluated theta."""
-
-  theta: jax.Array
-  opt_state: object
-  value: float
-  grad: jax.Array
-  n_failed: int
-  metrics: dict
-
-
-def evaluate_at(tuner: Tuner, theta, opt_state, model, batch) -> Step:
-  """The objective, its gradient and the rollouts' figures at theta (blocks until done)."""
-  if tuner.params_sharding is not None:
-    # theta where the optimizer's steps leave it (replicated on the rollouts' mesh): a
-    # host-made theta is another cache key of the gradient program, which then compiles twice
-    theta = jax.device_put(theta, tuner.params_sharding)
-  (value, m), grad = tuner.value_and_grad(theta, model, batch)
-  value, grad, m = jax.block_until_ready((value, grad, m))
-  n_failed = int(np.sum(~np.asarray(objective.counts(m))))
-  return Step(theta, opt_state, float(value), grad, n_failed, m)
-
-
-def _acceptable(cand: Step, cur: Step) -> bool:
-  return (np.isfinite(cand.value) and bool(np.all(np.isfinite(np.asarray(cand.grad))))
-          and cand.value <= cur.value and cand.n_failed <= cur.n_failed)
-
-
-def validate(tuner: Tuner, theta, model, batch: Batch) -> tuple[float, int]:
-  """The objective (mean of J) on the validation frames at theta and their failed
-  rollouts: a forward pass (`Tuner.evaluate`), no gradient."""
-  m = tuner.evaluate(tuner.cost(theta), model, batch)
-  j = np.asarray(m["objective"], np.float64)
-  return float(np.mean(j)), int(np.sum(~np.asarray(objective.counts(m))))
-
-
-def optimize(tuner: Tuner, cur: Step, model, train: Batch, steps: int, *, guard, bar=None,
-             validation: Batch | None = None) -> dict:
-  """`steps` trust-region steps from the evaluated `cur` (module docstring); with
-  `validation` frames a step is accepted only if their objective does not rise either (and
-  no more of them fail). Returns the run's record: the last accepted Step, the objective,
-  failure and validation histories (steps + 1 entries, [0] = cur's; validation [] without
-  it), the rejected steps (with the reason: "train" or "validation") and the seconds per
-  step."""
-  history, n_failed, seconds = [cur.value], [cur.n_failed], []
-  val = None if validation is None else validate(tuner, cur.theta, model, validation)
-  val_history = [] if val is None else [val[0]]
-  rejected, scale = [], 1.0
-  for k in range(steps):
-    t0 = time.perf_counter()
-    theta_c, state_c = tuner.propose(cur.theta, cur.opt_state, cur.grad, cur.value,
-                                     jnp.asarray(scale, cur.theta.dtype), model, train)
-    cand = evaluate_at(tuner, theta_c, state_c, model, train)
-    ok, reason, cand_val = _acceptable(cand, cur), "train", None
-    if ok and val is not None:  # the forward pass only where the training frames accept
-      cand_val = validate(tuner, cand.theta, model, validation)
-      ok = bool(np.isfinite(cand_val[0]) and cand_val[0] <= val[0] and cand_val[1] <= val[1])
-      reason = "validation"
-    guard.kick()
-    seconds.append(time.perf_counter() - t0)
-    if ok:
-      cur, val, scale, note = cand, cand_val, min(1.0, 2.0 * scale), ""
-    else:
-      rejected.append({"step": k + 1, "objective": cand.value, "n_failed": cand.n_failed,
-                       "scale": scale, "reason": reason,
-                       "validation_objective": None if cand_val is None else cand_val[0]})
-      scale *= 0.5
-      why = "" if cand_val is None else f", validation J {cand_val[0]:.4g}"
-      note = f" (rejected: J {cand.value:.4g}, {cand.n_failed} failed{why}; trust {scale:g})"
-    history.append(cur.value)
-    n_failed.append(cur.n_failed)
-    if val is not None:
-      val_history.append(val[0])
-    if bar is not None:
-      extra = "" if val is None else f", validation J {val[0]:.4g}"
-      bar.update(1, info=f"J {cur.value:.4g}{extra}{note}")
-  return {"last": cur, "history": history, "n_failed": n_failed,
-          "validation_history": val_history, "rejected": rejected, "seconds": seconds}
 
 
 def candidates(config, tuner: Tuner, theta0, theta, dtype) -> dict:
