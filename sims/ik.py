@@ -3,26 +3,20 @@
 Finds q with `ee` at a given position and, when the arm has the DOF, the home orientation
 (the one the controller holds). The redundant joint is pulled toward the home pose in the
 null space. A fixed iteration count keeps it vmappable; the residual is returned so that
-callers flag poses the arm cannot reach.
+callers flag poses the arm cannot reach. The kinematics is `sims.chain`'s (not MJX's: a
+fraction of its tracing and compile time).
 """
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
 
-from sims import control
-from sims.model import SimModel, make_data
-
-
-def _kin(sm: SimModel, q: jax.Array) -> mjx.Data:
-  d = make_data(sm, q)
-  return mjx.com_pos(sm.mx, mjx.kinematics(sm.mx, d))
+from sims import chain, control
+from sims.model import SimModel
 
 
 def home_orientation(sm: SimModel, dtype=None) -> jax.Array:
-  """(3, 3) orientation of `ee` at the home pose."""
-  d = _kin(sm, jnp.asarray(sm.home_qpos, dtype or sm.mx.opt.timestep.dtype))
-  return d.site_xmat[sm.ee_site]
+  """(3, 3) orientation of `ee` at the home pose (`SimModel.home_rot`: a constant)."""
+  return jnp.asarray(sm.home_rot, dtype or sm.mx.opt.timestep.dtype).reshape(3, 3)
 
 
 def solve_ik(sm: SimModel, x_des: jax.Array, *, iters: int = 60, damping: float = 1e-3,
@@ -37,8 +31,7 @@ def solve_ik(sm: SimModel, x_des: jax.Array, *, iters: int = 60, damping: float 
   ranges = jnp.asarray(sm.joint_ranges, dtype)
 
   def residual(q):
-    d = _kin(sm, q)
-    ee = control.ee_state(sm, d)
+    ee = chain.site_pose(sm, q, sm.ee_site)
     err = x_des - ee.x
     jac = ee.jacp
     if sm.hold_orientation:
@@ -46,7 +39,7 @@ def solve_ik(sm: SimModel, x_des: jax.Array, *, iters: int = 60, damping: float 
       jac = jnp.concatenate([ee.jacp, ee.jacr], axis=0)
     return err, jac
 
-  def body(_, q):
+  def body(q):
     err, jac = residual(q)
     jjt = jac @ jac.T + damping * jnp.eye(jac.shape[0], dtype=dtype)
     dq = jac.T @ jnp.linalg.solve(jjt, err)
@@ -54,8 +47,14 @@ def solve_ik(sm: SimModel, x_des: jax.Array, *, iters: int = 60, damping: float 
       pull = 0.1 * (q_home - q)
       dq = dq + pull - jac.T @ jnp.linalg.solve(jjt, jac @ pull)
     # cast: under jax_enable_x64, MJX's static float64 constants promote float32 models
-    return jnp.clip(q + step * dq, ranges[:, 0], ranges[:, 1]).astype(dtype)
+    return jnp.clip(q + step * dq, ranges[:, 0], ranges[:, 1]).astype(dtype), err
 
-  q = jax.lax.fori_loop(0, iters, body, q_home)
-  err, _ = residual(q)
-  return jax.lax.stop_gradient(q), jax.lax.stop_gradient(jnp.linalg.norm(err))
+  # iters updates, then the residual at the last iterate: one more pass whose update is
+  # dropped (the loop body is traced and compiled once).
+  def update(i, carry):
+    q, _ = carry
+    q_new, err = body(q)
+    return jnp.where(i < iters, q_new, q), jnp.linalg.norm(err).astype(dtype)
+
+  q, err = jax.lax.fori_loop(0, iters + 1, update, (q_home, jnp.zeros((), dtype)))
+  return jax.lax.stop_gradient(q), jax.lax.stop_gradient(err)

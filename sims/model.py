@@ -36,8 +36,8 @@ _SITES = ("wrist_ft", "ee", "handle")
     data_fields=["mx"],
     meta_fields=[
         "name", "nv", "ee_site", "wrist_site", "handle_site", "object_body", "link_body",
-        "object_mass", "torque_limits", "joint_ranges", "home_qpos", "shoulder", "reach",
-        "hold_orientation", "physics_dt", "partner_share", "payload_error"])
+        "object_mass", "torque_limits", "joint_ranges", "home_qpos", "home_rot", "shoulder",
+        "reach", "hold_orientation", "physics_dt", "partner_share", "payload_error"])
 @dataclasses.dataclass(frozen=True)
 class SimModel:
   """An arm that carries an object, ready for MJX.
@@ -53,6 +53,8 @@ class SimModel:
     torque_limits: (nv,) N m, from the actuators' ctrlrange.
     joint_ranges: (nv, 2) rad.
     home_qpos: (nv,) rad; the end-effector orientation held fixed is the one at this pose.
+    home_rot: (9,) that orientation, `ee`'s rotation matrix at home_qpos, row-major
+      (MuJoCo C's `mj_kinematics`, float64): a constant, not traced.
     shoulder: (3,) world position of the second joint's anchor (the workspace centre).
     reach: m, an upper bound on |x_ee - shoulder| over all poses (sum of link lengths).
     hold_orientation: whether the arm has the DOF (nv >= 6) to hold the orientation.
@@ -77,6 +79,7 @@ class SimModel:
   torque_limits: tuple
   joint_ranges: tuple
   home_qpos: tuple
+  home_rot: tuple
   shoulder: tuple
   reach: float
   hold_orientation: bool
@@ -109,6 +112,8 @@ def validate_mj_model(m: mujoco.MjModel) -> None:
   """Raises ValueError unless `m` fits `sims`' assumptions (see the module docstring)."""
   if m.nq != m.nv or not np.all(m.jnt_type == mujoco.mjtJoint.mjJNT_HINGE):
     raise ValueError(f"model: expected hinge joints only (nq == nv), got nq={m.nq} nv={m.nv}")
+  if np.any(m.body_jntnum > 1):
+    raise ValueError("model: expected at most one joint per body (`sims.chain`)")
   if m.nu != m.nv or not np.all(m.actuator_trnid[:, 0] == np.arange(m.nv)):
     raise ValueError(f"model: expected one actuator per joint in order, got nu={m.nu}")
   if not (np.allclose(m.actuator_gear[:, 0], 1.0) and np.allclose(m.actuator_gear[:, 1:], 0.0)
@@ -131,6 +136,14 @@ def validate_mj_model(m: mujoco.MjModel) -> None:
     raise ValueError("model: expected a body 'object' with no joint (welded to the last link)")
   if np.any(m.body_parentid == obj):
     raise ValueError("model: expected the body 'object' to have no child bodies")
+
+
+def _home_rot(m: mujoco.MjModel, ee_site: int, home: np.ndarray) -> tuple:
+  """`ee`'s orientation (9,) at the home pose, row-major (MuJoCo C)."""
+  d = mujoco.MjData(m)
+  d.qpos[:] = home
+  mujoco.mj_kinematics(m, d)
+  return tuple(map(float, d.site_xmat[ee_site]))
 
 
 def _reach(m: mujoco.MjModel, ee_site: int) -> tuple[np.ndarray, float]:
@@ -181,6 +194,7 @@ def build_model(name: str, dtype=jnp.float32, object_mass: float | None = None) 
       handle_site=site("handle"), object_body=int(obj), link_body=int(m.body_parentid[obj]),
       object_mass=float(m.body_mass[obj]), torque_limits=tuple(map(float, limits)),
       joint_ranges=tuple(map(tuple, ranges.tolist())), home_qpos=tuple(map(float, home)),
+      home_rot=_home_rot(m, site("ee"), home),
       shoulder=tuple(map(float, shoulder)), reach=reach, hold_orientation=m.nv >= 6,
       physics_dt=float(m.opt.timestep),
       partner_share=_partner_share(m, int(obj), site("ee"), site("handle")))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import sims
-from sims import model, physics
+from sims import chain, model, physics
 
 N_STEPS = 40
 
@@ -175,3 +175,36 @@ def test_wam_split_step_and_sensor_match_mujoco_c():
     mujoco.mj_step(m, d)
     np.testing.assert_allclose(qpos[k], d.qpos, atol=1e-9)
     np.testing.assert_allclose(qvel[k], d.qvel, atol=1e-8)
+
+
+@pytest.mark.parametrize("name", ["arm3", "wam"])
+def test_chain_site_pose_matches_mujoco_c(name):
+  """`sims.chain.site_pose` (the IK's and the rollout start's kinematics) against MuJoCo C's
+  mj_kinematics + mj_jacSite, float64, random joint angles, every site of the model."""
+  sm = model.build_model(name, jnp.float64)
+  m = model.load_mj_model(name)
+  d = mujoco.MjData(m)
+  pose = jax.jit(chain.site_pose, static_argnums=2)
+  rng = np.random.default_rng(3)
+  for _ in range(4):
+    q = rng.uniform(-2.0, 2.0, m.nv)
+    d.qpos[:] = q
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_comPos(m, d)
+    for site in range(m.nsite):
+      jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+      mujoco.mj_jacSite(m, d, jacp, jacr, site)
+      p = pose(sm, jnp.asarray(q), site)
+      np.testing.assert_allclose(p.x, d.site_xpos[site], atol=1e-12)
+      np.testing.assert_allclose(p.rot, d.site_xmat[site].reshape(3, 3), atol=1e-12)
+      np.testing.assert_allclose(p.jacp, jacp, atol=1e-12)
+      np.testing.assert_allclose(p.jacr, jacr, atol=1e-12)
+  np.testing.assert_allclose(np.asarray(sims.ik.home_orientation(sm)).ravel(),
+                             _home_site_xmat(m, sm), atol=1e-12)
+
+
+def _home_site_xmat(m, sm):
+  d = mujoco.MjData(m)
+  d.qpos[:] = sm.home_qpos
+  mujoco.mj_kinematics(m, d)
+  return d.site_xmat[sm.ee_site]

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sims import control, human as human_lib, ik, interaction, links, sensing
+from sims import chain, control, human as human_lib, ik, interaction, links, sensing
 from sims import tasks as tasks_lib
 from sims import env as env_lib
 from sims.control import OSCConfig
@@ -46,9 +46,12 @@ def start(env: Env, gains, task, human, q0=None):
   ik_err = jnp.zeros((), dtype)
   if q0 is None:
     q0, ik_err = ik.solve_ik(sm, gains.reference[0, :3], iters=env.ik_iters)
-  d0 = interaction.sense(env, human, jnp.zeros((), dtype), make_data(sm, q0)).d
+  # The grip needs the two sites' positions only (`sims.chain`); the first physics step
+  # senses the state in full (its position and velocity stages set every derived field).
+  d0 = make_data(sm, q0)
+  handle, ee = (chain.site_pose(sm, d0.qpos, s).x for s in (sm.handle_site, sm.ee_site))
   zeros3 = jnp.zeros(3, dtype)
-  grip0 = (d0.site_xpos[sm.handle_site], d0.site_xpos[sm.handle_site] - d0.site_xpos[sm.ee_site])
+  grip0 = (handle, handle - ee)
   reading0 = sensing.WristReading(zeros3, zeros3, zeros3, zeros3, zeros3)
   return State(d0, reading0, grip0), ik_err, ik.home_orientation(sm, dtype)
 
