@@ -1,23 +1,46 @@
 """Forward kinematics of an arm's hinge chain in a few traced operations (pure, jittable).
 
 `site_pose` is MuJoCo's `mj_kinematics` + `mj_jacSite` restricted to what the initial
-poses need (one site's position, orientation and Jacobians), written for the models `sims`
-accepts (hinge joints, at most one per body; `sims.model.validate_mj_model`): per body
-`R_i = R_p R(body_quat_i) R(axis_i, q_i - qpos0_i)` and
-`x_i = x_p + R_p body_pos_i + R_p R(body_quat_i) jnt_pos_i - R_i jnt_pos_i` (the hinge turns
-about its anchor). MJX's `kinematics` computes every body, geom and site under `vmap` and
-costs about a second of tracing and compiling per use on a CPU; the inverse kinematics
-(`sims.ik`) and the rollout's start use this instead, so that a compiled rollout holds MJX's
-kinematics once, in its physics step (tests compare with MuJoCo C).
+poses need (one site's position, orientation and Jacobians), for the models `sims` accepts
+(hinge joints, at most one per body; `sims.model.validate_mj_model`). Per body i with parent
+p, fixed offset o_i and rotation C_i, and hinge (anchor a_i, unit axis k_i) at angle
+q_i - qpos0_i:
+    R_i = R_p C_i Rot(k_i, q_i - qpos0_i),    x_i = x_p + R_p o_i + R_p C_i a_i - R_i a_i
+(the hinge turns about its anchor). The constants are the MuJoCo C model's, in numpy
+(`SimModel.chain`), so only the hinges' rotations are traced. MJX's `kinematics` computes
+every body, geom and site under `vmap` and costs about a second of tracing and compiling
+per use on a CPU; the inverse kinematics (`sims.ik`) and the rollout's start use this, so
+that a compiled rollout holds MJX's kinematics once, in its physics step.
 """
 
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
-from sims.model import SimModel
+
+class Link(NamedTuple):
+  """One body of the chain (numpy constants, hashable as tuples): parent body index;
+  offset (3,) and rotation (9,, row-major) from the parent's frame; its hinge's dof index
+  (-1: none), anchor (3,) and unit axis (3,) in the body's frame, and qpos0."""
+
+  parent: int
+  offset: tuple
+  rotation: tuple
+  dof: int
+  anchor: tuple
+  axis: tuple
+  qpos0: float
+
+
+class Site(NamedTuple):
+  """A site: its body, offset (3,) and rotation (9,) in that body's frame."""
+
+  body: int
+  offset: tuple
+  rotation: tuple
 
 
 class SitePose(NamedTuple):
@@ -30,52 +53,60 @@ class SitePose(NamedTuple):
   jacr: jax.Array
 
 
-def _quat_mat(q: jax.Array) -> jax.Array:
-  """(3, 3) rotation of the unit quaternion q = (w, x, y, z)."""
-  w, x, y, z = q[0], q[1], q[2], q[3]
-  return jnp.stack([
-      jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
-      jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
-      jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])])
+def _hinge(axis: np.ndarray, angle: jax.Array) -> jax.Array:
+  """(3, 3) rotation by `angle` about the unit `axis` (Rodrigues: I + sin K + (1 - cos) K^2)."""
+  k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+  return np.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
 
 
-def _axis_angle_mat(axis: jax.Array, angle: jax.Array) -> jax.Array:
-  """(3, 3) rotation by `angle` about the unit `axis` (Rodrigues)."""
-  zero = jnp.zeros_like(axis[0])
-  k = jnp.stack([jnp.stack([zero, -axis[2], axis[1]]), jnp.stack([axis[2], zero, -axis[0]]),
-                 jnp.stack([-axis[1], axis[0], zero])])
-  return jnp.eye(3, dtype=axis.dtype) + jnp.sin(angle) * k + (1 - jnp.cos(angle)) * (k @ k)
-
-
-def site_pose(sm: SimModel, q: jax.Array, site: int) -> SitePose:
-  """The world pose and Jacobians of `site` at joint angles q (nv,) (module docstring)."""
-  mx = sm.mx
+def site_pose(sm, q: jax.Array, site: int) -> SitePose:
+  """The world pose and Jacobians of `site` (an id) of `sm` (a `SimModel`: its `chain` and
+  `sites` constants) at joint angles q (nv,) (module docstring)."""
+  links, site = sm.chain, sm.sites[site]
   dtype = q.dtype
-  parent, jnt_adr = np.asarray(mx.body_parentid), np.asarray(mx.body_jntadr)
-  body = int(mx.site_bodyid[site])
+  c = lambda a, shape=(3,): np.asarray(a, np.float64).reshape(shape)  # noqa: E731
   xs, rots, anchors, axes = [jnp.zeros(3, dtype)], [jnp.eye(3, dtype=dtype)], {}, {}
-  for i in range(1, body + 1):
-    x_p, r_p = xs[parent[i]], rots[parent[i]]
-    x = x_p + r_p @ mx.body_pos[i].astype(dtype)
-    rot = r_p @ _quat_mat(mx.body_quat[i].astype(dtype))
-    j = int(jnt_adr[i])
-    if j >= 0:
-      pos, axis = mx.jnt_pos[j].astype(dtype), mx.jnt_axis[j].astype(dtype)
-      anchors[j], axes[j] = x + rot @ pos, rot @ axis
-      adr = int(mx.jnt_qposadr[j])
-      rot = rot @ _axis_angle_mat(axis, q[adr] - mx.qpos0[adr].astype(dtype))
-      x = anchors[j] - rot @ pos
-    xs.append(x)
-    rots.append(rot)
-  x = xs[body] + rots[body] @ mx.site_pos[site].astype(dtype)
-  rot = rots[body] @ _quat_mat(mx.site_quat[site].astype(dtype))
+  for i, link in enumerate(links[:site.body], start=1):
+    x_p, r_p = xs[link.parent], rots[link.parent]
+    x, rot = x_p + r_p @ c(link.offset), r_p @ c(link.rotation, (3, 3))
+    if link.dof >= 0:
+      anchor = x + rot @ c(link.anchor)
+      anchors[i], axes[i] = anchor, rot @ c(link.axis)
+      rot = rot @ _hinge(c(link.axis), q[link.dof] - link.qpos0).astype(dtype)
+      x = anchor - rot @ c(link.anchor)
+    xs.append(x.astype(dtype))
+    rots.append(rot.astype(dtype))
+  x = xs[site.body] + rots[site.body] @ c(site.offset)
+  rot = rots[site.body] @ c(site.rotation, (3, 3))
   jacp, jacr = jnp.zeros((3, sm.nv), dtype), jnp.zeros((3, sm.nv), dtype)
-  b = body
-  while b > 0:  # the joints between the site's body and the world
-    j = int(jnt_adr[b])
-    if j >= 0:
-      dof = int(mx.jnt_dofadr[j])
-      jacp = jacp.at[:, dof].set(jnp.cross(axes[j], x - anchors[j]))
-      jacr = jacr.at[:, dof].set(axes[j])
-    b = int(parent[b])
-  return SitePose(x, rot, jacp, jacr)
+  b = site.body
+  while b > 0:  # the hinges between the site's body and the world
+    link = links[b - 1]
+    if link.dof >= 0:
+      jacp = jacp.at[:, link.dof].set(jnp.cross(axes[b], x - anchors[b]))
+      jacr = jacr.at[:, link.dof].set(axes[b])
+    b = link.parent
+  return SitePose(x.astype(dtype), rot.astype(dtype), jacp, jacr)
+
+
+def constants(m) -> tuple[tuple, tuple]:
+  """(links, sites) of the MuJoCo C model m (`Link`s of bodies 1.., `Site`s in id order)."""
+  def t(a):
+    return tuple(map(float, np.asarray(a, np.float64).ravel()))
+
+  def rot(quat):
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, np.asarray(quat, np.float64))
+    return t(r)
+
+  links = []
+  for i in range(1, m.nbody):
+    j = int(m.body_jntadr[i]) if m.body_jntnum[i] else -1
+    links.append(Link(int(m.body_parentid[i]), t(m.body_pos[i]), rot(m.body_quat[i]),
+                      int(m.jnt_dofadr[j]) if j >= 0 else -1,
+                      t(m.jnt_pos[j]) if j >= 0 else (0.0, 0.0, 0.0),
+                      t(m.jnt_axis[j]) if j >= 0 else (0.0, 0.0, 1.0),
+                      float(m.qpos0[m.jnt_qposadr[j]]) if j >= 0 else 0.0))
+  sites = tuple(Site(int(m.site_bodyid[s]), t(m.site_pos[s]), rot(m.site_quat[s]))
+                for s in range(m.nsite))
+  return tuple(links), sites

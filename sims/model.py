@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from sims import wam
+from sims import chain, wam
 
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 MODEL_NAMES = ("arm3", "wam")
@@ -37,7 +37,8 @@ _SITES = ("wrist_ft", "ee", "handle")
     meta_fields=[
         "name", "nv", "ee_site", "wrist_site", "handle_site", "object_body", "link_body",
         "object_mass", "torque_limits", "joint_ranges", "home_qpos", "home_rot", "shoulder",
-        "reach", "hold_orientation", "physics_dt", "partner_share", "payload_error"])
+        "reach", "hold_orientation", "physics_dt", "partner_share", "chain", "sites",
+        "payload_error"])
 @dataclasses.dataclass(frozen=True)
 class SimModel:
   """An arm that carries an object, ready for MJX.
@@ -65,6 +66,8 @@ class SimModel:
       that its weight puts no moment on the robot's grip (`ee`): the projection of the
       object's centre of mass on the line from `ee` to `handle`, as a fraction of that line
       (0.47 for the WAM's plank, 0.5 for arm3's). See `sims.payload`.
+    chain, sites: the kinematic constants of the bodies and sites (`sims.chain.Link`,
+      `sims.chain.Site`), from the MuJoCo C model.
   """
 
   mx: mjx.Model
@@ -85,6 +88,8 @@ class SimModel:
   hold_orientation: bool
   physics_dt: float
   partner_share: float
+  chain: tuple = ()
+  sites: tuple = ()
   payload_error: float = 0.0
 
 
@@ -186,6 +191,7 @@ def build_model(name: str, dtype=jnp.float32, object_mass: float | None = None) 
   site = lambda s: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, s)
   obj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "object")
   shoulder, reach = _reach(m, site("ee"))
+  links, sites = chain.constants(m)
   mx = mjx.put_model(m)
   mx = jax.tree.map(
       lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, mx)
@@ -197,7 +203,8 @@ def build_model(name: str, dtype=jnp.float32, object_mass: float | None = None) 
       home_rot=_home_rot(m, site("ee"), home),
       shoulder=tuple(map(float, shoulder)), reach=reach, hold_orientation=m.nv >= 6,
       physics_dt=float(m.opt.timestep),
-      partner_share=_partner_share(m, int(obj), site("ee"), site("handle")))
+      partner_share=_partner_share(m, int(obj), site("ee"), site("handle")),
+      chain=links, sites=sites)
 
 
 def make_data(sm: SimModel, qpos: jax.Array, qvel: jax.Array | None = None) -> mjx.Data:
