@@ -274,16 +274,15 @@ def phase_reference(pm: PhaseModel, tau, rate, t, tempo=1.0):
   vel = rate * (p0[1] + f0 * dp[1]) + f1 * dp[0]
   acc = rate * rate * (p0[2] + f0 * dp[2]) + 2.0 * rate * f1 * dp[1] + f2 * dp[0]
 
-  def force(s):  # F(tau + rate s; b_{t + s})
+  def gmr(s):  # GMR's mean and covariance at tau + rate s for the frames b_{t + s}
     b_s = frames_at(pm.b, pm.b_shift, t + s, pm.shift_time, pm.shift_duration)
-    return _gmr_at(product(pm.hsmm.gmm, pm.a, b_s), tau + rate * s)[0][2 * d:]
+    return _gmr_at(product(pm.hsmm.gmm, pm.a, b_s), tau + rate * s)
 
-  f, fd = jax.jvp(force, (0.0 * t,), (one,))
+  (mean, cov), (mean_rate, _) = jax.jvp(gmr, (0.0 * t,), (one,))  # cov's tangent: unused
   scale = 1.0 + pm.lead_mask * (tempo - 1.0)
-  state = jnp.concatenate([x, vel, scale * f])
-  ref_rate = jnp.concatenate([vel, acc, scale * fd])
-  b_t = frames_at(pm.b, pm.b_shift, t, pm.shift_time, pm.shift_duration)
-  return state, ref_rate, _gmr_at(product(pm.hsmm.gmm, pm.a, b_t), tau)[1]
+  state = jnp.concatenate([x, vel, scale * mean[2 * d:]])
+  ref_rate = jnp.concatenate([vel, acc, scale * mean_rate[2 * d:]])
+  return state, ref_rate, cov
 
 
 def step_gains(state, rate, cov, r, **gain_options) -> ImpedanceGains:
