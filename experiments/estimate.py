@@ -25,7 +25,7 @@ BYTES_PER_LANE_STEP = 3.3e3  # float32; a lane's trajectory, gains and temporari
 BATCH_BYTES_PER_LANE_STEP = 0.8e3
 S_PER_PHYSICS_STEP = 63e-6  # one lane's physics step (MJX on the CPU), s
 S_PER_CONTROLLER_STEP = 0.33e-3  # one frame set's GMR and CARE at one control step, s
-COMPILE_S = 45.0  # the teacher's, the controllers' and the rollouts' compiles
+COMPILE_S = 25.0  # the teacher's, the controllers' and the rollouts' traces and compiles
 GRADIENT_COST = 15.0  # a tune step's rollout with its gradient (checkpointed), in rollouts
 
 
