@@ -166,7 +166,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
         config, ev, model, cost=pipeline.cost_matrix(c.r, c.ratio, c.shape),
         frames=(fr.A, fr.b)))
   gains = rep.gains
-  nominal_gains = jax.tree.map(lambda a: np.asarray(a[0]), gains)
+  nominal_gains = jax.tree.map(lambda a: np.asarray(a)[0], gains)
   saved.save(Path(out_dir) / saved.FILENAME, demos, model, info, bic, times, nominal_gains)
   sim_gains, online = phase.run_controllers(config, env, model, X, demos, rep,
                                             (fr.A, fr.b), pipeline.cost_matrix(c.r, c.ratio,
