@@ -187,6 +187,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
              "log_likelihood": float(np.asarray(info.log_likelihood)[int(info.n_iter) - 1]),
              "bic": float(bic)},
       "riccati_failed": int(np.sum(~np.asarray(gains.converged))),
+      "riccati_fallbacks": 0 if gains.fallback is None else int(np.sum(gains.fallback)),
       "reproductions_with_failed_gains": int(np.sum(~np.all(good, axis=-1))),
       "gain_limits": gain_limits(good_steps, ro.physics_dt) if n_good else {},
       "stability": stability_report(good_steps, ro.physics_dt, sim.humans) if n_good else {},

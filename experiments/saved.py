@@ -51,7 +51,8 @@ def save(path, demos: data_lib.Demos, model: tg.TPGMM, info: tg.FitInfo, bic, ti
                 fit_converged=np.asarray(info.converged), fit_finite=np.asarray(info.finite),
                 bic=f64(bic), times=f64(times))
   if gains is not None:
-    arrays.update({f"gains_{k}": np.asarray(v) for k, v in gains._asdict().items()})
+    arrays.update({f"gains_{k}": np.asarray(v) for k, v in gains._asdict().items()
+                   if v is not None})
   path = Path(path)
   np.savez(path, **arrays)
   return path
@@ -90,7 +91,8 @@ def load(path) -> Saved:
   info = tg.FitInfo(arrays["fit_log_likelihood"], arrays["fit_n_iter"],
                     arrays["fit_converged"], arrays["fit_finite"])
   gains = None
-  if all(f"gains_{f}" in arrays for f in tg.ImpedanceGains._fields):
-    gains = tg.ImpedanceGains(**{f: arrays[f"gains_{f}"] for f in tg.ImpedanceGains._fields})
+  have = [f for f in tg.ImpedanceGains._fields if f"gains_{f}" in arrays]
+  if set(tg.ImpedanceGains._fields) - set(tg.ImpedanceGains._field_defaults) <= set(have):
+    gains = tg.ImpedanceGains(**{f: arrays[f"gains_{f}"] for f in have})
   return Saved(demos=demos, model=model, info=info,
                bic=float(arrays["bic"]), times=arrays["times"], gains=gains)

@@ -177,3 +177,26 @@ def test_written_out_smith_and_elementwise_products_give_the_same_solution():
   assert not bool(stable) and int(k) == 8  # A = I is not Hurwitz: flagged
   with pytest.raises(ValueError, match="smith_doublings"):
     care_path.solve_care_path(a, b, q, R, smith_doublings=-1)
+
+
+def test_fallback_flags_reach_the_gains(monkeypatch):
+  """The path solver's per-step fallback flags come out of `infinite_horizon_gains` (and so
+  `ImpedanceGains.fallback`, counted as a run's `riccati_fallbacks`): the spike of the test
+  above at a Newton cap of 8 falls back at t = 6, 7; the per-step solver never does, and
+  both give the same S."""
+  from tpgmm_jax import gains as gains_lib
+  rng = np.random.default_rng(6)
+  a, b = force_augmented_system(3, jnp.float64)
+  q = smooth_precisions(rng, t=12)
+  q[6] = smooth_precisions(np.random.default_rng(7), t=12, cond=1e8)[0]
+  c = jnp.zeros((12, 9))
+  monkeypatch.setattr(care_path, "solve_care_path",
+                      functools.partial(care_path.solve_care_path, max_newton=8))
+  path = gains_lib.infinite_horizon_gains(a, b, q, R, c, care_solver="path")
+  per_step = gains_lib.infinite_horizon_gains(a, b, q, R, c, care_solver="per_step")
+  np.testing.assert_array_equal(np.nonzero(np.asarray(path.fallback))[0], [6, 7])
+  assert not np.any(np.asarray(per_step.fallback))
+  assert max(rel(path.riccati[t], per_step.riccati[t]) for t in range(12)) < 1e-8
+  g = gains_lib.split_gains(jnp.zeros((12, 9)), path.gain, path.feedforward, path.riccati,
+                            path.converged, path.fallback)
+  np.testing.assert_array_equal(np.asarray(g.fallback), np.asarray(path.fallback))

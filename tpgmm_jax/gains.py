@@ -139,12 +139,14 @@ class RiccatiGains(NamedTuple):
     gain: (T, 2d, n) the full gain (robot rows first, then the simulated human's).
     feedforward: (T, 2d) the feedforward input.
     converged: (T,) bool, the solver's flag per step.
+    fallback: (T,) bool, the steps the path solver solved again per step (`care_path`).
   """
 
   riccati: jax.Array
   gain: jax.Array
   feedforward: jax.Array
   converged: jax.Array
+  fallback: jax.Array
 
 
 def feedforward_term(a, b, s, r, c):
@@ -195,7 +197,8 @@ def infinite_horizon_gains(a, b, q, r, c, *, care_solver: str = "auto", max_iter
         a, b, q_, r_, max_iter=max_iter, refine=refine))(q, rs)
   k, dvec = jax.vmap(lambda s_, r_, c_: feedforward_term(a, b, s_, r_, c_))(res.S, rs, c)
   ff = jax.vmap(lambda r_, d_: spd_solve(r_, mm(b.T, d_[:, None]))[:, 0])(rs, dvec)
-  return RiccatiGains(riccati=res.S, gain=k, feedforward=ff, converged=res.converged)
+  return RiccatiGains(riccati=res.S, gain=k, feedforward=ff, converged=res.converged,
+                      fallback=res.fallback)
 
 
 def finite_ode_gains(a, b, q, r, c, dt, *, substeps: int = 4, max_iter: int = 40,
@@ -220,7 +223,8 @@ def finite_ode_gains(a, b, q, r, c, dt, *, substeps: int = 4, max_iter: int = 40
   _, d_end = feedforward_term(a, b, s_end.S, r[-1], c[-1])
   sol = lqr.riccati_ode(a, b, q, r, c, dt, s_end.S, d_end, substeps=substeps)
   ok = s_end.converged & jnp.all(jnp.isfinite(sol.S), axis=(-1, -2))
-  return RiccatiGains(riccati=sol.S, gain=sol.K, feedforward=sol.feedforward, converged=ok)
+  return RiccatiGains(riccati=sol.S, gain=sol.K, feedforward=sol.feedforward, converged=ok,
+                      fallback=jnp.zeros(ok.shape, bool))
 
 
 def finite_horizon_gains(a, b, q, r, reference, c, dt, *, max_iter: int = 40) -> RiccatiGains:
@@ -257,7 +261,8 @@ def finite_horizon_gains(a, b, q, r, reference, c, dt, *, max_iter: int = 40) ->
   d_end = jnp.linalg.solve(eye - acl.T, -mm(acl.T, mm(s_end.S, c_end[:, None])))
   sol = lqr.tracking_recursion(ad, bd, qd, rd, ref_ext, s_end.S, d_end[:, 0])
   ok = s_end.converged & jnp.all(jnp.isfinite(sol.S), axis=(-1, -2))
-  return RiccatiGains(riccati=sol.S, gain=sol.K, feedforward=sol.feedforward, converged=ok)
+  return RiccatiGains(riccati=sol.S, gain=sol.K, feedforward=sol.feedforward, converged=ok,
+                      fallback=jnp.zeros(ok.shape, bool))
 
 
 def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
@@ -337,7 +342,8 @@ def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
       ref_src = reference if feedforward else jnp.zeros_like(reference)
       sol = finite_horizon_gains(a, b, q, rs, ref_src, c, dt, max_iter=max_iter)
 
-  g = split_gains(reference, sol.gain, sol.feedforward, sol.riccati, sol.converged)
+  g = split_gains(reference, sol.gain, sol.feedforward, sol.riccati, sol.converged,
+                  sol.fallback)
   if coupling == "passive":
     g = g._replace(force_gain=bound_force_gain(g.force_gain, jnp.asarray(force_gain_bound,
                                                                          dtype)))
@@ -348,7 +354,8 @@ def impedance_gains(reference, covariance, r, *, dt, mode: str = "infinite",
   return g._replace(converged=g.converged & finite)
 
 
-def split_gains(reference, gain, feedforward, riccati, converged) -> ImpedanceGains:
+def split_gains(reference, gain, feedforward, riccati, converged,
+                fallback=None) -> ImpedanceGains:
   """Eqs. (19)-(20): the full gain `K_t = R_t^{-1} B^T S_t` (T, 2d, 3d) and feedforward
   (T, 2d) split into the robot's rows, `[K^P, K^V, K^F]` and `u_ff` of Eq. (5) (first d),
   and the simulated human's (last d rows, Eq. (19)'s second block)."""
@@ -357,7 +364,7 @@ def split_gains(reference, gain, feedforward, riccati, converged) -> ImpedanceGa
       reference=reference, stiffness=gain[:, :d, :d], damping=gain[:, :d, d:2 * d],
       force_gain=gain[:, :d, 2 * d:], feedforward=feedforward[:, :d],
       human_gain=gain[:, d:, :], human_feedforward=feedforward[:, d:], riccati=riccati,
-      converged=converged)
+      converged=converged, fallback=fallback)
 
 
 def _check_psd(name, x):

@@ -57,6 +57,8 @@ class ImpedanceGains(NamedTuple):
     human_feedforward: (T, d) `(R^v)^{-1} B2^T d_t`.
     riccati: (T, n, n) the Riccati solution `S_t`.
     converged: (T,) bool, whether every Riccati solve along the trajectory converged.
+    fallback: (T,) bool, the steps whose solve is the path solver's per-step fallback
+      (`care_path`: its warm-started Newton did not converge there); None where not recorded.
   """
 
   reference: jax.Array
@@ -68,3 +70,4 @@ class ImpedanceGains(NamedTuple):
   human_feedforward: jax.Array
   riccati: jax.Array
   converged: jax.Array
+  fallback: jax.Array | None = None
