@@ -78,15 +78,17 @@ def site_pose(sm, q: jax.Array, site: int) -> SitePose:
     rots.append(rot.astype(dtype))
   x = xs[site.body] + rots[site.body] @ c(site.offset)
   rot = rots[site.body] @ c(site.rotation, (3, 3))
-  jacp, jacr = jnp.zeros((3, sm.nv), dtype), jnp.zeros((3, sm.nv), dtype)
-  b = site.body
-  while b > 0:  # the hinges between the site's body and the world
-    link = links[b - 1]
-    if link.dof >= 0:
-      jacp = jacp.at[:, link.dof].set(jnp.cross(axes[b], x - anchors[b]))
-      jacr = jacr.at[:, link.dof].set(axes[b])
-    b = link.parent
-  return SitePose(x.astype(dtype), rot.astype(dtype), jacp, jacr)
+  bodies, b = [], site.body
+  while b > 0:  # the hinged bodies between the site's body and the world
+    if links[b - 1].dof >= 0:
+      bodies.append(b)
+    b = links[b - 1].parent
+  dofs = np.array([links[b - 1].dof for b in bodies], int)
+  axis = jnp.stack([axes[b] for b in bodies])  # (J, 3) world axes of those hinges
+  lever = x - jnp.stack([anchors[b] for b in bodies])  # (J, 3) anchor -> site
+  jacp = jnp.zeros((3, sm.nv), dtype).at[:, dofs].set(jnp.cross(axis, lever).T)
+  jacr = jnp.zeros((3, sm.nv), dtype).at[:, dofs].set(axis.T)
+  return SitePose(x.astype(dtype), rot.astype(dtype), jacp, jacr.astype(dtype))
 
 
 def constants(m) -> tuple[tuple, tuple]:
