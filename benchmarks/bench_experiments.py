@@ -62,8 +62,7 @@ def rollout_baseline(name: str, overrides: tuple[str, ...], batch: int, repeats:
   ev = pipeline.Evaluator.from_config(config, times, ctx.env)
   _, _, gains = pipeline.controllers(config, ev, model, origins[:1], rotations[:1])
   dtype = ctx.dtype
-  g = jax.tree.map(lambda a: jnp.repeat(a, batch, axis=0), gains)._replace(
-      riccati=None, converged=None)
+  g = jax.tree.map(lambda a: jnp.repeat(a, batch, axis=0), gains.controller())
   env = ctx.env
   task = pipeline.tasks(origins[1:], rotations[1:], dtype)
   human, _ = simulate.humans(config, ctx.keys["rollouts"], batch, float(times[-1]), dtype)

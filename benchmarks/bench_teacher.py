@@ -116,7 +116,7 @@ class Bench:
     """Deviations (S, M7, T, 3) of the runs pushed along x1 and x3 from the unpushed run."""
     s, m7, pt, dur = len(self.seeds), self.m7, self.config.perturbation, self.duration
     sel = lambda a: a[:, :m7].reshape((s * m7,) + a.shape[2:])  # noqa: E731
-    gs = jax.tree.map(lambda a: sel(np.asarray(a)), g._replace(riccati=None, converged=None))
+    gs = jax.tree.map(lambda a: sel(np.asarray(a)), g.controller())
     o, rot = sel(origins), sel(rotations)
     heights = sims.human.reference_height(gs.reference, o[:, 0], o[:, 1])
     centre, half = pt.time * dur, 0.5 * pt.width

@@ -127,7 +127,7 @@ def parts(ev, model, train, ctx, config, st, theta, cost, fwd, reps):
 
   gains = jax.jit(jax.vmap(ev.gains, in_axes=(None, 0, 0, None)))(model, train.origins,
                                                                    train.rotations, cost)
-  gains = gains._replace(riccati=None, converged=None)
+  gains = gains.controller()
   tasks = pipeline.tasks(train.origins, train.rotations, ctx.dtype)
   one = lambda g, task, h, k, q0: sims.rollout(ev.env, g, task, h, k, q0).metrics  # noqa: E731
 

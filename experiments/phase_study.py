@@ -83,7 +83,7 @@ def study(config, out_dir, conditions=None, n_frames=None) -> dict:
          if cfg.rollout.target_shift else jax.tree.map(lambda v: v[1:], rep.gains))
     cfg_o = dataclasses.replace(cfg, rollout=dataclasses.replace(cfg.rollout,
                                                                  partner_tempo=(slowest, 1.0)))
-    lanes_time.append(g._replace(riccati=None, converged=None))
+    lanes_time.append(g.controller())
     lanes_online.append(online(cfg_o, hsmm, a_new, b_new, shift, cost, times, dtype))
     lanes_h.append(h)
     names.append(name)

@@ -335,8 +335,7 @@ class Evaluator:
   def rollout_gains(self, g, origins, rotations, human, key, q0=None):
     """`rollout` for gains already computed (ImpedanceGains, T leading)."""
     task = sims.Task(origins[0], rotations[0], origins[1], rotations[1])
-    res = sims.rollout(self.env, g._replace(riccati=None, converged=None), task, human, key,
-                       q0)
+    res = sims.rollout(self.env, g.controller(), task, human, key, q0)
     return res, jnp.all(jax.lax.stop_gradient(g.converged))
 
   def metrics(self, model, origins, rotations, cost, human, key, q0=None) -> dict:

@@ -126,7 +126,7 @@ def run(config: Config, env, origins, rotations, times, gains, key, online=None)
   lane = np.concatenate([np.arange(1, n_new + 1), np.zeros(1 + len(axes), int)]
                         + [np.arange(1, n_push + 1)] * len(axes))
   task = pipeline.tasks(origins[lane], rotations[lane], env.dtype)
-  g = jax.tree.map(lambda a: np.asarray(a)[lane], gains)._replace(riccati=None, converged=None)
+  g = jax.tree.map(lambda a: np.asarray(a)[lane], gains.controller())
   g = phase.hold_last(g, phase.horizon(times, base, human, config.rollout.control_dt))
   keys = jax.random.split(jax.random.fold_in(key, 1), n_base)
   keys = jnp.concatenate([keys] + [keys[:n_push]] * len(axes))

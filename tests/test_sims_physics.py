@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
 import sims
 from sims import chain, model, physics
@@ -199,12 +200,7 @@ def test_chain_site_pose_matches_mujoco_c(name):
       np.testing.assert_allclose(p.rot, d.site_xmat[site].reshape(3, 3), atol=1e-12)
       np.testing.assert_allclose(p.jacp, jacp, atol=1e-12)
       np.testing.assert_allclose(p.jacr, jacr, atol=1e-12)
-  np.testing.assert_allclose(np.asarray(sims.ik.home_orientation(sm)).ravel(),
-                             _home_site_xmat(m, sm), atol=1e-12)
-
-
-def _home_site_xmat(m, sm):
-  d = mujoco.MjData(m)
-  d.qpos[:] = sm.home_qpos
-  mujoco.mj_kinematics(m, d)
-  return d.site_xmat[sm.ee_site]
+  # the home orientation (a MuJoCo C constant of the model) against MJX's kinematics
+  d_home = mjx.kinematics(sm.mx, model.make_data(sm, jnp.asarray(sm.home_qpos)))
+  np.testing.assert_allclose(np.asarray(sims.ik.home_orientation(sm)),
+                             np.asarray(d_home.site_xmat[sm.ee_site]), atol=1e-12)

@@ -71,3 +71,8 @@ class ImpedanceGains(NamedTuple):
   riccati: jax.Array
   converged: jax.Array
   fallback: jax.Array | None = None
+
+  def controller(self) -> "ImpedanceGains":
+    """The fields a controller runs on: the solver's diagnostics (riccati, converged,
+    fallback) dropped, as a rollout takes them."""
+    return self._replace(riccati=None, converged=None, fallback=None)
