@@ -331,8 +331,10 @@ def test_a_tiny_wam_tuning_run_lowers_the_objective_and_reports_it():
   for name in ("tuned", "paper", "initial"):
     ev = m["evaluation"][name]["heldout"]
     assert ev["n_rollouts"] == 1 and math.isfinite(ev["objective"])
-  assert set(m["train_terms_before"]) == {"placement", "tracking", "partner_force",
-                                          "robot_command"}
+  # the terms of tune.toml's objective ("constrained": the person's effort and the hinges)
+  assert config.objective.kind == "constrained"
+  assert set(m["train_terms_before"]) == {"partner_force", "tracking_excess",
+                                          "placement_excess", "felt_mass_excess"}
 
 
 def test_candidates_are_the_paper_r_and_the_constant_grid():
