@@ -322,6 +322,27 @@ def carry_force(h: HumanParams, t, p_handle, v_handle, p0, p1, reference=None, o
   return (1.0 - h.follow) * f_a + h.follow * f_d
 
 
+def handle_force(h: HumanParams, t, grip, p_handle, v_handle, x_ee, target_pos, f_b,
+                 reference=None, *, keep_orientation: bool = True):
+  """The partner's active force at the handle (beyond holding their share) of an arm whose
+  handle is at p_handle (3,) moving at v_handle (3,), its end-effector at x_ee (3,).
+
+  Args:
+    grip: `update_grip`'s pair so far. target_pos: (3,) x^T (moved by `moved_target`).
+    f_b: (3,) model (b)'s integrated optimal input. reference: (9,) the control step's
+    reference for a partner who follows it (`carry_force`; None: own plan only).
+    keep_orientation: `partner_goal`'s.
+
+  Returns:
+    (f_h (3,) N, the updated grip).
+  """
+  grip = update_grip(h, t, grip, p_handle, x_ee)
+  target_pos = moved_target(h, target_pos, t)
+  goal = partner_goal(target_pos, grip, p_handle, x_ee, keep_orientation=keep_orientation)
+  f_a = carry_force(h, t, p_handle, v_handle, grip[0], goal, reference, goal - target_pos)
+  return applied_force(h, t, f_a, f_b), grip
+
+
 def optimal_rate(human_gain, human_feedforward, zeta, reference) -> jax.Array:
   """Model (b), Eq. (19) second block: v (3,) = -human_gain (zeta - zetabar) + ff."""
   return -human_gain @ (zeta - reference) + human_feedforward

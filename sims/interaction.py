@@ -69,12 +69,8 @@ def partner(state: StepState, human: human_lib.HumanParams, t: jax.Array, grip, 
   sm, d, ee = state.sm, state.d, state.ee
   p_h = d.site_xpos[sm.handle_site]
   v_h = ee.xd + jnp.cross(ee.omega, p_h - ee.x)
-  grip = human_lib.update_grip(human, t, grip, p_h, ee.x)
-  target_pos = human_lib.moved_target(human, target_pos, t)
-  goal = human_lib.partner_goal(target_pos, grip, p_h, ee.x,
+  return human_lib.handle_force(human, t, grip, p_h, v_h, ee.x, target_pos, f_b, reference,
                                 keep_orientation=sm.hold_orientation)
-  f_a = human_lib.carry_force(human, t, p_h, v_h, grip[0], goal, reference, goal - target_pos)
-  return human_lib.applied_force(human, t, f_a, f_b), grip
 
 
 def handle_wrench(state: StepState, f_h: jax.Array, push: jax.Array | None = None

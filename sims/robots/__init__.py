@@ -2,7 +2,9 @@
 
   `arm`     the 7-DOF Barrett WAM ("wam") and the 3-joint test arm ("arm3"): MJCF arms
             carrying a plank with the partner at its handle (d = 3);
-  `planar`  a point mass on two slide joints, for planar demonstrations (d = 2).
+  `planar`  a point mass on two slide joints, for planar demonstrations (d = 2);
+  `shaped`  an arm's task-space plant, Eq. (16) `xdd = u + f` with the arm's partner, no
+            MJX (`shaped.from_arm(env)`; the tuner's gradient, `tune.gradient`).
 
 A robot module gives:
   make_env(...)                          its env (a frozen pytree: `dim`, `dtype`,
@@ -23,14 +25,16 @@ A robot module gives:
 and `sims.robots.loop` runs the closed loop, the batch and the metrics for all of them.
 """
 
-from sims.robots import arm, planar
+from sims.robots import arm, planar, shaped
 
 ROBOTS = {"wam": arm, "arm3": arm, "planar": planar}
 
 
 def of(env):
   """The robot module of an env."""
-  return planar if isinstance(env, planar.PlanarEnv) else arm
+  if isinstance(env, planar.PlanarEnv):
+    return planar
+  return shaped if isinstance(env, shaped.ShapedEnv) else arm
 
 
 def make_env(robot: str, **kwargs):
