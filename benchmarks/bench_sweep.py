@@ -85,6 +85,10 @@ def bench_tune(sets) -> None:
   _row("first gradient incl. compile (s)", f"{m['first_evaluation_s']:.1f}")
   _row("dJ/dlog R per term, all terms (s)", f"{m['term_gradients_s']:.1f}")
   _row("the steps alone (s)", f"{m['tune_s']:.1f}")
+  _row(f"the {m['steps']}-step tune incl. its compile: first gradient + steps (s)",
+       f"{m['first_evaluation_s'] + m['tune_s']:.1f}")
+  _row("gradient on / proposals run on the arm / rejected by the plant",
+       f"{m['gradient']} / {m['arm_runs']} / {m['n_rejected_by_plant']}")
   _row("s per gradient step vs s per forward pass", f"{m['s_per_step']:.3f}", f"{fwd:.3f}",
        f"{m['s_per_step'] / fwd:.2f}")
   _row("training J after vs before", f"{m['train_objective_after']:.4g}",

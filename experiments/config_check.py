@@ -113,6 +113,14 @@ def check_consistency(config: Config) -> Config:
   if ro.partner_tempo and not 0 < ro.partner_tempo[0] <= ro.partner_tempo[1]:
     raise ConfigError(f"rollout.partner_tempo: expected [lo, hi] with 0 < lo <= hi, got "
                       f"{list(ro.partner_tempo)}")
+  if config.experiment.kind == "tune" and config.tune.gradient == "shaped":
+    if ro.robot == "planar":
+      raise ConfigError("tune.gradient: 'shaped' is an arm's task-space plant; the planar robot "
+                        "is its own (a point mass): expected 'arm'")
+    if not ro.inertia_shaping or ro.force_feedback != "compensated":
+      raise ConfigError("tune.gradient: 'shaped' takes the gradient on Eq. (16)'s plant, which "
+                        "needs rollout.inertia_shaping = true and rollout.force_feedback = "
+                        "'compensated'")
   if config.model.path and config.experiment.kind == "sweep":
     raise ConfigError("model.path: not used by sweeps (they fit every K of sweep.n_components)")
   if config.rollout.control_dt < config.rollout.physics_dt:

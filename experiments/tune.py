@@ -46,7 +46,8 @@ from experiments import compiling, evaluation, memo, objective, pipeline, shardi
 from experiments.config import ConfigError
 from experiments.tune_report import (  # noqa: F401  (paired_improvement: the tests')
     batch_report, markdown, paired_improvement, summary, term_gradients, training_objective)
-from experiments.tune_steps import Step, evaluate_at, optimize, validate  # noqa: F401
+from experiments.tune_steps import (  # noqa: F401
+    CORRECTED, Step, evaluate_at, optimize, plant_offsets, validate)
 
 PAPER_R = 0.01  # the paper's hand-set R = 0.01 I (Section VI)
 PARAMETERIZATIONS = ("log_diag", "cholesky", "time_basis")
@@ -94,12 +95,19 @@ class Tuner:
   """The compiled pieces of a tuning run (`make_tuner` builds them).
 
   Attributes:
-    value_and_grad: `(theta, model, batch, weights=None) -> ((J (), figures dict of (B,)),
-      grad)`, one jitted program: J the batch's mean, its terms' means weighted by `weights`
-      (`objective.batch_value`; None: ones).
+    value_and_grad: `(theta, model, batch, weights=None, offsets=None) -> ((J (), figures
+      dict of (B,)), grad)`, one jitted program on the gradient's plant: J the batch's mean,
+      its terms' means weighted by `weights` (`objective.batch_value`; None: ones), the
+      figures `CORRECTED` shifted by `offsets` (`plant_offsets`; None: none) and the
+      rollouts that fail on the arm failed, before scoring; the figures returned are the
+      plant's own.
+    plant_value: jitted `(theta, model, batch, offsets) -> (J (), figures)`: the same J, a
+      forward pass (None when the gradient runs on the arm itself).
     propose: jitted `(theta, opt_state, grad, value, scale, model, batch) -> (theta',
       opt_state')`: the optimizer's step from theta, scaled by `scale`.
-    evaluate: jitted `(cost (6, 6) or (T, 6, 6), model, batch) -> figures dict of (B,)`.
+    evaluate: jitted `(cost (6, 6) or (T, 6, 6), model, batch) -> figures dict of (B,)`:
+      the rollouts on the arm (MJX).
+    score: jitted `figures -> J ()`, the tuner's J of the arm's figures.
     cost: `theta -> R` of the parameterization. optimizer: the optax transformation.
     params_sharding: where theta lives (replicated over the rollouts' mesh), or None.
   """
@@ -110,6 +118,8 @@ class Tuner:
   cost: object
   optimizer: object
   params_sharding: object = None
+  plant_value: object = None
+  score: object = None
 
 
 def _optimizer(name: str, learning_rate: float):
@@ -119,10 +129,13 @@ def _optimizer(name: str, learning_rate: float):
 
 def make_tuner(ev: pipeline.Evaluator, *, parameterization: str, optimizer: str,
                learning_rate: float, n_devices: int, chunk_size: int | None = None,
-               fast_compile: bool = False, n_basis: int = 1, smooth: bool = False) -> Tuner:
+               fast_compile: bool = False, n_basis: int = 1, smooth: bool = False,
+               plant: pipeline.Evaluator | None = None) -> Tuner:
   """Builds the jitted pieces of a tuning run (see `Tuner`); `chunk_size`: rollouts vmapped
   at once per device (None: all); `n_basis`: J of "time_basis"; `smooth`: the training J's
-  hinges kernel-smoothed over the batch (`objective.batch_value`)."""
+  hinges kernel-smoothed over the batch (`objective.batch_value`); `plant`: the Evaluator
+  whose rollouts the gradient runs on (`sims.robots.shaped`, `tune.gradient = "shaped"`;
+  None: the arm's, `ev`)."""
   mesh = sharding.batch_mesh(n_devices)
   opt = _optimizer(optimizer, learning_rate)
   basis = (tg.bernstein_basis(jnp.asarray(ev.times), n_basis)
@@ -130,42 +143,55 @@ def make_tuner(ev: pipeline.Evaluator, *, parameterization: str, optimizer: str,
   cost = lambda theta: cost_from_params(theta, parameterization,  # noqa: E731
                                         None if basis is None else basis.astype(theta.dtype))
 
-  def element(i, r, model, batch):
-    b = jax.tree.map(lambda a: a[i], batch)
-    return evaluation.rollout_figures(ev, model, b.origins, b.rotations, r, b.humans, b.keys,
-                                      b.q0)
+  def batched_figures(e, use_q0):
+    def element(i, r, model, batch):
+      b = jax.tree.map(lambda a: a[i], batch)
+      return evaluation.rollout_figures(e, model, b.origins, b.rotations, r, b.humans, b.keys,
+                                        b.q0 if use_q0 else None)
+    fn = sharding.shard_vmap(element, mesh, (0, None, None, None), chunk_size=chunk_size)
+    return lambda r, model, batch: fn(jnp.arange(batch.origins.shape[0]), r, model, batch)
 
-  batched = sharding.shard_vmap(element, mesh, (0, None, None, None), chunk_size=chunk_size)
-
-  def figures(r, model, batch):
-    return batched(jnp.arange(batch.origins.shape[0]), r, model, batch)
-
+  figures = batched_figures(ev, True)
+  # the plant starts at the reference (no joints, no IK): the batch's q0 are the arm's
+  grad_figures = figures if plant is None else batched_figures(plant, False)
   n_terms = len(objective.TERMS[ev.scoring.kind])
 
-  def loss(theta, model, batch, weights):
-    m = figures(cost(theta), model, batch)
-    return objective.batch_value(m, ev.scoring, weights, smooth), m
+  def scored(m, weights, offsets):
+    if offsets is not None:
+      m = {**m, **{k: m[k] + offsets[k] for k in CORRECTED},
+           "finite": m["finite"] & offsets["arm_counts"]}
+    return objective.batch_value(m, ev.scoring, weights, smooth)
+
+  def loss(theta, model, batch, weights, offsets):
+    m = grad_figures(cost(theta), model, batch)
+    return scored(m, weights, offsets), m
 
   jit = functools.partial(jax.jit, compiler_options=compiling.compiler_options(fast_compile))
   grad_fn = jit(jax.value_and_grad(loss, has_aux=True))
 
-  def value_and_grad(theta, model, batch, weights=None):
+  def value_and_grad(theta, model, batch, weights=None, offsets=None):
     w = jnp.ones(n_terms, theta.dtype) if weights is None else weights
-    return grad_fn(theta, model, batch, w)
+    return grad_fn(theta, model, batch, w, offsets)
 
   @jit
   def propose(theta, opt_state, grad, value, scale, model, batch):
     if optimizer == "lbfgs":
-      value_fn = lambda t: loss(t, model, batch, jnp.ones(n_terms, t.dtype))[0]  # noqa: E731
+      ones = jnp.ones(n_terms, theta.dtype)
+      value_fn = lambda t: loss(t, model, batch, ones, None)[0]  # noqa: E731
       updates, new_state = opt.update(grad, opt_state, theta, value=value, grad=grad,
                                       value_fn=value_fn)
     else:
       updates, new_state = opt.update(grad, opt_state, theta)
     return optax.apply_updates(theta, jax.tree.map(lambda u: scale * u, updates)), new_state
 
+  plant_value = None
+  if plant is not None:
+    plant_value = jit(lambda theta, model, batch, offsets: loss(
+        theta, model, batch, jnp.ones(n_terms, theta.dtype), offsets))
   return Tuner(value_and_grad=value_and_grad, propose=propose, evaluate=jit(figures),
                cost=cost, optimizer=opt,
-               params_sharding=jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+               params_sharding=jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()),
+               plant_value=plant_value, score=jit(lambda m: scored(m, None, None)))
 
 
 _TUNERS = memo.Memo(4)
@@ -180,11 +206,15 @@ def tuner_for(ctx: pipeline.Context, times) -> tuple[pipeline.Evaluator, Tuner]:
   def make():
     env = dataclasses.replace(ctx.env, checkpoint=tu.checkpoint)
     ev = pipeline.Evaluator.from_config(config, times, env)
+    plant = None
+    if tu.gradient == "shaped":
+      plant = dataclasses.replace(ev, env=sims.robots.shaped.from_arm(
+          env, checkpoint=tu.checkpoint))
     n_devices = pipeline.check_devices(tu.n_devices, "tune.n_devices")
     return ev, make_tuner(ev, parameterization=tu.parameterization, optimizer=tu.optimizer,
                           learning_rate=tu.learning_rate, n_devices=n_devices,
                           n_basis=tu.n_basis, fast_compile=config.experiment.fast_compile,
-                          smooth=tu.smooth_constraints)
+                          smooth=tu.smooth_constraints, plant=plant)
   return _TUNERS.get((config, tuple(float(t) for t in times)), make)
 
 

@@ -8,6 +8,13 @@
                                    validation frames, neither rises there); s halves on a
                                    rejection and doubles, up to 1, on an acceptance
 
+With a plant (`Tuner.plant_value`, `tune.gradient = "shaped"`) J and the failures are always
+the arm's (MJX) and the gradient is the task-space plant's, corrected at each accepted theta
+to the arm's figures there (`plant_offsets`: the corrected plant's J equals the arm's at
+that theta, its gradient is the plant's). A proposal whose corrected plant J rises is
+rejected without running the arm; one whose plant J does not rise is run on the arm and
+accepted as above.
+
 `tuner` is an `experiments.tune.Tuner`, the batches `experiments.tune.Batch`.
 """
 
@@ -21,8 +28,28 @@ import numpy as np
 from experiments import objective
 
 
+# The figures of the task-space plant shifted to the arm's at the current point (`offsets`,
+# zeroth-order model management): the tracking errors and both efforts. The felt mass is
+# the gains' and exact on both.
+CORRECTED = ("tracking_error", "release_tracking", "human_effort", "robot_effort")
+
+
+def plant_offsets(arm: dict, plant: dict) -> dict:
+  """The corrections of the plant's figures at one theta: (B,) per `CORRECTED` figure, the
+  arm's minus the plant's (0 on rollouts that do not count on the arm), and `arm_counts`
+  (B,) bool, the rollouts that count on the arm: one that fails there scores the failure
+  penalty on the corrected plant too (the plant has no joint or torque limits)."""
+  ok = np.asarray(objective.counts(arm), bool)
+  out = {k: jnp.asarray(np.where(ok, np.asarray(arm[k], np.float64)
+                                 - np.asarray(plant[k], np.float64), 0.0),
+                        jnp.asarray(plant[k]).dtype) for k in CORRECTED}
+  out["arm_counts"] = jnp.asarray(ok)
+  return out
+
+
 class Step(NamedTuple):
-  """The host's view of one evaluated theta."""
+  """The host's view of one evaluated theta: J, failures and figures are the arm's; with a
+  plant, `plant_value` is the corrected plant's J at theta and `offsets` its corrections."""
 
   theta: jax.Array
   opt_state: object
@@ -30,18 +57,34 @@ class Step(NamedTuple):
   grad: jax.Array
   n_failed: int
   metrics: dict
+  plant_value: float = float("nan")
+  offsets: dict | None = None
 
 
-def evaluate_at(tuner, theta, opt_state, model, batch) -> Step:
-  """The objective, its gradient and the rollouts' figures at theta (blocks until done)."""
+def _failed(m) -> int:
+  return int(np.sum(~np.asarray(objective.counts(m))))
+
+
+def evaluate_at(tuner, theta, opt_state, model, batch, plant_figures=None) -> Step:
+  """The objective, its gradient and the rollouts' figures at theta (blocks until done).
+  With a plant: the arm's rollouts (a forward pass), the plant's at theta (`plant_figures`,
+  or a forward pass) for the corrections, then the corrected plant's gradient."""
   if tuner.params_sharding is not None:
     # theta where the optimizer's steps leave it (replicated on the rollouts' mesh): a
     # host-made theta is another cache key of the gradient program, which then compiles twice
     theta = jax.device_put(theta, tuner.params_sharding)
-  (value, m), grad = tuner.value_and_grad(theta, model, batch)
-  value, grad, m = jax.block_until_ready((value, grad, m))
-  n_failed = int(np.sum(~np.asarray(objective.counts(m))))
-  return Step(theta, opt_state, float(value), grad, n_failed, m)
+  if tuner.plant_value is None:
+    (value, m), grad = tuner.value_and_grad(theta, model, batch)
+    value, grad, m = jax.block_until_ready((value, grad, m))
+    return Step(theta, opt_state, float(value), grad, _failed(m), m)
+  m = jax.block_until_ready(tuner.evaluate(tuner.cost(theta), model, batch))
+  value = float(tuner.score(m))
+  if plant_figures is None:
+    plant_figures = tuner.plant_value(theta, model, batch, None)[1]
+  offsets = plant_offsets(m, plant_figures)
+  (plant_value, _), grad = jax.block_until_ready(
+      tuner.value_and_grad(theta, model, batch, None, offsets))
+  return Step(theta, opt_state, value, grad, _failed(m), m, float(plant_value), offsets)
 
 
 def _acceptable(cand: Step, cur: Step) -> bool:
@@ -54,7 +97,7 @@ def validate(tuner, theta, model, batch) -> tuple[float, int]:
   rollouts: a forward pass (`Tuner.evaluate`), no gradient."""
   m = tuner.evaluate(tuner.cost(theta), model, batch)
   j = np.asarray(m["objective"], np.float64)
-  return float(np.mean(j)), int(np.sum(~np.asarray(objective.counts(m))))
+  return float(np.mean(j)), _failed(m)
 
 
 def optimize(tuner, cur: Step, model, train, steps: int, *, guard, bar=None,
@@ -64,8 +107,8 @@ def optimize(tuner, cur: Step, model, train, steps: int, *, guard, bar=None,
   no more of them fail). Returns the run's record: the last accepted Step, the objective,
   failure and validation histories (steps + 1 entries, [0] = cur's; validation [] without
   it), the rejected steps (with the reason: "train" or "validation") and the seconds per
-  step."""
-  history, n_failed, seconds = [cur.value], [cur.n_failed], []
+  step, and the number of proposals run on the arm (`arm_runs`)."""
+  history, n_failed, seconds, arm_runs = [cur.value], [cur.n_failed], [], 0
   val = None if validation is None else validate(tuner, cur.theta, model, validation)
   val_history = [] if val is None else [val[0]]
   rejected, scale = [], 1.0
@@ -73,8 +116,19 @@ def optimize(tuner, cur: Step, model, train, steps: int, *, guard, bar=None,
     t0 = time.perf_counter()
     theta_c, state_c = tuner.propose(cur.theta, cur.opt_state, cur.grad, cur.value,
                                      jnp.asarray(scale, cur.theta.dtype), model, train)
-    cand = evaluate_at(tuner, theta_c, state_c, model, train)
-    ok, reason, cand_val = _acceptable(cand, cur), "train", None
+    cand_val = None
+    if tuner.plant_value is None:
+      cand = evaluate_at(tuner, theta_c, state_c, model, train)
+      ok, reason = _acceptable(cand, cur), "train"
+    else:
+      plant_j, plant_m = tuner.plant_value(theta_c, model, train, cur.offsets)
+      plant_j = float(plant_j)
+      ok, reason = bool(np.isfinite(plant_j) and plant_j <= cur.plant_value), "plant"
+      cand = Step(theta_c, state_c, float("nan"), None, cur.n_failed, {}, plant_j)
+      if ok:
+        cand = evaluate_at(tuner, theta_c, state_c, model, train, plant_m)
+        arm_runs += 1
+        ok, reason = _acceptable(cand, cur), "arm"
     if ok and val is not None:  # the forward pass only where the training frames accept
       cand_val = validate(tuner, cand.theta, model, validation)
       ok = bool(np.isfinite(cand_val[0]) and cand_val[0] <= val[0] and cand_val[1] <= val[1])
@@ -85,11 +139,13 @@ def optimize(tuner, cur: Step, model, train, steps: int, *, guard, bar=None,
       cur, val, scale, note = cand, cand_val, min(1.0, 2.0 * scale), ""
     else:
       rejected.append({"step": k + 1, "objective": cand.value, "n_failed": cand.n_failed,
-                       "scale": scale, "reason": reason,
+                       "plant_objective": cand.plant_value, "scale": scale, "reason": reason,
                        "validation_objective": None if cand_val is None else cand_val[0]})
       scale *= 0.5
       why = "" if cand_val is None else f", validation J {cand_val[0]:.4g}"
-      note = f" (rejected: J {cand.value:.4g}, {cand.n_failed} failed{why}; trust {scale:g})"
+      j = (f"plant J {cand.plant_value:.4g}" if reason == "plant"
+           else f"J {cand.value:.4g}, {cand.n_failed} failed")
+      note = f" (rejected: {j}{why}; trust {scale:g})"
     history.append(cur.value)
     n_failed.append(cur.n_failed)
     if val is not None:
@@ -98,4 +154,5 @@ def optimize(tuner, cur: Step, model, train, steps: int, *, guard, bar=None,
       extra = "" if val is None else f", validation J {val[0]:.4g}"
       bar.update(1, info=f"J {cur.value:.4g}{extra}{note}")
   return {"last": cur, "history": history, "n_failed": n_failed,
-          "validation_history": val_history, "rejected": rejected, "seconds": seconds}
+          "validation_history": val_history, "rejected": rejected, "seconds": seconds,
+          "arm_runs": arm_runs}

@@ -118,11 +118,6 @@ def _toy_tuner(fail_beyond: float, learning_rate: float, validation_center: floa
                     cost=lambda theta: theta, optimizer=opt)
 
 
-class _NoGuard:
-  def kick(self):
-    pass
-
-
 def test_trust_region_rejects_steps_that_fail_rollouts_and_recovers():
   from experiments import tune
   # SGD with lr 0.9 from 0 would step to 1.8 (> 1.2: the rollouts fail there).
@@ -347,3 +342,98 @@ def test_candidates_are_the_paper_r_and_the_constant_grid():
   np.testing.assert_allclose(np.diag(cands["grid_r=0.03,ratio=0.1"]),
                              [0.03] * 3 + [0.003] * 3, rtol=1e-12)
   np.testing.assert_allclose(cands["paper"], 0.01 * np.eye(6))
+
+
+def test_the_task_space_plant_gives_the_arms_gradient_and_its_corrected_value():
+  """`tune.gradient = "shaped"`: the gradient of the plant of Eq. (16) (`sims.robots.shaped`)
+  points where the arm's (MJX) does, and with the offsets of `plant_offsets` the plant's J
+  is the arm's at that theta (zeroth-order consistency), the failed lane included."""
+  import dataclasses
+
+  from experiments import tune
+  from sims.robots import shaped
+
+  st, theta, batch = wam_problem()
+  ev = st.evaluator
+  plant = dataclasses.replace(ev, env=shaped.from_arm(ev.env))
+  tuner = tune.make_tuner(ev, parameterization="log_diag", optimizer="adam",
+                          learning_rate=0.1, n_devices=1, fast_compile=True, plant=plant)
+  (_, m_arm), g_arm = st.tuner.value_and_grad(theta, st.model, batch)
+  arm = {k: np.asarray(v) for k, v in m_arm.items()}
+  _, m_plant = tuner.plant_value(theta, st.model, batch, None)
+  plant_m = {k: np.asarray(v) for k, v in m_plant.items()}
+  # the 2 kN push fails the arm (its torques saturate), not the plant (it has no limits)
+  assert arm["finite"].tolist() == [True, False] and bool(plant_m["finite"][0])
+  # The stable lane's figures: the plant leaves out the arm's own dynamics, not the carry.
+  for k, rel in (("human_effort", 0.25), ("tracking_error", 0.35)):
+    assert plant_m[k][0] == pytest.approx(arm[k][0], rel=rel), k
+  offsets = tune.plant_offsets(arm, plant_m)
+  (j_corrected, _), g_plant = tuner.value_and_grad(theta, st.model, batch, None, offsets)
+  assert float(j_corrected) == pytest.approx(float(tuner.score(m_arm)), rel=1e-9)
+  g_arm, g_plant = np.asarray(g_arm), np.asarray(g_plant)
+  cosine = g_arm @ g_plant / (np.linalg.norm(g_arm) * np.linalg.norm(g_plant))
+  assert cosine > 0.99, (cosine, g_arm, g_plant)
+
+
+def test_steps_on_a_plant_are_judged_on_the_arm():
+  """A toy arm J = |theta - 1|^2 and a plant that is off, |theta - 0.8|^2 (both scored as the
+  tracking figure): each accepted step's J is the arm's, never rising; a proposal the
+  corrected plant rejects never runs the arm; at every accepted theta the corrected plant's
+  J is the arm's."""
+  import optax
+
+  from experiments import tune
+
+  opt = optax.sgd(1.2)  # overshoots: the plant rejects the full step
+  ones = jnp.ones(2, bool)
+
+  def figures(track):
+    zero = jnp.zeros(2)
+    return {"tracking_error": jnp.full(2, track), "release_tracking": zero,
+            "human_effort": zero, "robot_effort": zero, "finite": ones, "ik_ok": ones}
+
+  def score(m):
+    return jnp.mean(jnp.where(m["finite"], m["tracking_error"], 100.0))
+
+  def plant_loss(theta, offsets):
+    m = figures(jnp.sum((theta - 0.8) ** 2))
+    if offsets is not None:
+      m = {**m, **{k: m[k] + offsets[k] for k in tune.CORRECTED},
+           "finite": m["finite"] & offsets["arm_counts"]}
+    return score(m), figures(jnp.sum((theta - 0.8) ** 2))
+
+  grad_fn = jax.jit(jax.value_and_grad(plant_loss, has_aux=True))
+  arm_calls = []
+
+  def evaluate(cost, model, batch):
+    arm_calls.append(np.asarray(cost))
+    return figures(jnp.sum((cost - 1.0) ** 2))
+
+  @jax.jit
+  def propose(theta, state, grad, value, scale, model, batch):
+    updates, state = opt.update(grad, state, theta)
+    return optax.apply_updates(theta, jax.tree.map(lambda u: scale * u, updates)), state
+
+  tuner = tune.Tuner(
+      value_and_grad=lambda theta, model, batch, weights=None, offsets=None: grad_fn(
+          theta, offsets),
+      propose=propose, evaluate=evaluate, cost=lambda theta: theta, optimizer=opt,
+      plant_value=lambda theta, model, batch, offsets: plant_loss(theta, offsets),
+      score=score)
+  theta0 = jnp.array([3.0, -1.0])
+  first = tune.evaluate_at(tuner, theta0, opt.init(theta0), None, None)
+  assert first.value == pytest.approx(8.0) and first.plant_value == pytest.approx(8.0)
+  arm_calls.clear()
+  rec = tune.optimize(tuner, first, None, None, 12, guard=_NoGuard())
+  history = np.asarray(rec["history"])
+  assert np.all(np.diff(history) <= 0) and history[-1] < 0.2
+  by_plant = sum(r["reason"] == "plant" for r in rec["rejected"])
+  assert by_plant >= 1 and rec["arm_runs"] == len(arm_calls) == 12 - by_plant
+  last = rec["last"]
+  assert last.value == pytest.approx(float(np.sum((np.asarray(last.theta) - 1.0) ** 2)))
+  assert last.plant_value == pytest.approx(last.value, rel=1e-6)
+
+
+class _NoGuard:
+  def kick(self):
+    pass
