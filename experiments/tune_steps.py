@@ -28,6 +28,10 @@ import numpy as np
 from experiments import objective
 
 
+# The steps stop once the trust factor falls below this (14 rejections in a row): a step of
+# 1e-4 x the optimizer's moves J by less than float32 resolves, so the run has converged.
+MIN_TRUST = 1e-4
+
 # The figures of the task-space plant shifted to the arm's at the current point (`offsets`,
 # zeroth-order model management): the tracking errors and both efforts. The felt mass is
 # the gains' and exact on both.
@@ -106,12 +110,13 @@ def optimize(tuner, cur: Step, model, train, steps: int, *, guard, bar=None,
   `validation` frames a step is accepted only if their objective does not rise either (and
   no more of them fail). Returns the run's record: the last accepted Step, the objective,
   failure and validation histories (steps + 1 entries, [0] = cur's; validation [] without
-  it), the rejected steps (with the reason: "train" or "validation") and the seconds per
-  step, and the number of proposals run on the arm (`arm_runs`)."""
+  it), the rejected steps (with the reason: "train", "plant", "arm" or "validation"), the
+  seconds per step, the number of proposals run on the arm (`arm_runs`) and `stopped_at`
+  (the step after which the trust factor fell below `MIN_TRUST`, None if it never did)."""
   history, n_failed, seconds, arm_runs = [cur.value], [cur.n_failed], [], 0
   val = None if validation is None else validate(tuner, cur.theta, model, validation)
   val_history = [] if val is None else [val[0]]
-  rejected, scale = [], 1.0
+  rejected, scale, stopped_at = [], 1.0, None
   for k in range(steps):
     t0 = time.perf_counter()
     theta_c, state_c = tuner.propose(cur.theta, cur.opt_state, cur.grad, cur.value,
@@ -153,6 +158,11 @@ def optimize(tuner, cur: Step, model, train, steps: int, *, guard, bar=None,
     if bar is not None:
       extra = "" if val is None else f", validation J {val[0]:.4g}"
       bar.update(1, info=f"J {cur.value:.4g}{extra}{note}")
+    if scale < MIN_TRUST:
+      stopped_at = k + 1
+      if bar is not None:
+        bar.update(steps - stopped_at, info=f"J {cur.value:.4g}: converged (trust {scale:g})")
+      break
   return {"last": cur, "history": history, "n_failed": n_failed,
           "validation_history": val_history, "rejected": rejected, "seconds": seconds,
-          "arm_runs": arm_runs}
+          "arm_runs": arm_runs, "stopped_at": stopped_at}
