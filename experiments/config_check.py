@@ -113,6 +113,9 @@ def check_consistency(config: Config) -> Config:
   if ro.partner_tempo and not 0 < ro.partner_tempo[0] <= ro.partner_tempo[1]:
     raise ConfigError(f"rollout.partner_tempo: expected [lo, hi] with 0 < lo <= hi, got "
                       f"{list(ro.partner_tempo)}")
+  if config.tune.smooth_constraints and config.tune.chance_constraints:
+    raise ConfigError("tune.chance_constraints: one estimate of the budgets on new frames at a "
+                      "time; tune.smooth_constraints is on too")
   if config.experiment.kind == "tune" and config.tune.gradient == "shaped":
     if ro.robot == "planar":
       raise ConfigError("tune.gradient: 'shaped' is an arm's task-space plant; the planar robot "

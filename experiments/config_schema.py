@@ -303,10 +303,16 @@ class TuneConfig:
   smooth_constraints: bool = opt(False, "constrained objective: the tuner's J estimates each "
                                  "squared hinge's mean on new frames by a Gaussian kernel of "
                                  "Silverman's bandwidth over the training rollouts")
-  gradient: str = opt("arm", "where the gradient is taken: arm (through the MJX rollouts) | "
-                      "shaped (through the arm's task-space plant of Eq. (16), "
-                      "sims.robots.shaped, corrected to the arm's figures at each accepted "
-                      "step; J and every acceptance stay the arm's)", choices=("arm", "shaped"))
+  chance_constraints: bool = opt(False, "constrained objective: the tuner's J takes each "
+                                 "budget on its figure's one-sided 95 % prediction bound "
+                                 "for a new frame over the training rollouts (mean + t s "
+                                 "sqrt(1 + 1/n)): the budgets hold on 19 new frames in 20")
+  gradient: str = opt("auto", "where the gradient is taken: shaped (through the arm's "
+                      "task-space plant of Eq. (16), sims.robots.shaped, corrected to the arm's "
+                      "figures at each accepted step; J and every acceptance stay the arm's) | "
+                      "arm (through the MJX rollouts) | auto (shaped on an arm with inertia "
+                      "shaping and the compensated force, else arm)",
+                      choices=("auto", "arm", "shaped"))
   checkpoint: bool = opt(True, "jax.checkpoint the rollout (memory for recompute)")
   n_devices: int = opt(0, "devices to shard over; 0 = all of the machine", lo=0)
   grid_r: tuple[float, ...] = opt((0.001, 0.003, 0.01, 0.03, 0.1), "the constant grid "

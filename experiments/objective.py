@@ -21,7 +21,9 @@ with `m_felt` the largest, over the axes, of the mean felt mass `1 / (1 - K^F_ii
 the partner holds the object (`felt_mass_carrying`) and `e_release` the controller's share
 of the placement error (|x - xbar| at the release). The squared hinges are the quadratic
 penalty of the constraints (0 where they hold, smooth at the bound); the tuner may take their
-kernel estimate over the batch instead (`smoothed_hinge`, `batch_value(smooth=True)`).
+kernel estimate over the batch instead (`smoothed_hinge`, `batch_value(smooth=True)`), or
+each once on the figure's 95 % prediction bound for a new frame (`prediction_bound`,
+`batch_value(bound=True)`: a chance constraint).
 
 `E_human = int |f_h|^2 dt` (N^2 s) and `E_robot = int |u|^2 dt` (m^2/s^3) are the rollout
 metrics of `sims`, `T_d` (s) the rollout's duration. The reference's own miss of the target
@@ -181,17 +183,9 @@ def _used(kind: str) -> tuple:
   return ("release_tracking", "tracking_error", "human_effort", "robot_effort")
 
 
-def safe_terms(metrics, obj: Objective, smooth: bool = False) -> tuple[dict, jax.Array]:
-  """The terms of J per rollout (`terms`; `smooth`: the kernel-smoothed hinges over the
-  rollouts that count), 0 where the rollout does not count, and which rollouts count ((B,)
-  or () bool: stable, started where asked, finite figures).
-
-  The double select: a failed rollout's figures are replaced before the terms are computed,
-  so their NaN or infinite partials never meet the zero cotangent (0 * NaN = NaN).
-
-  Raises:
-    ValueError: `kind` unknown, or "constrained" without `felt_mass` in the metrics.
-  """
+def _safe_figures(metrics, obj: Objective) -> tuple[dict, jax.Array]:
+  """The figures J uses (`_used`), each replaced by 1 where the rollout does not count, and
+  which rollouts count (stable, started where asked, finite figures)."""
   if obj.kind not in KINDS:
     raise ValueError(f"objective.kind: expected one of {KINDS}, got {obj.kind!r}")
   if obj.kind == "constrained" and not (isinstance(metrics, dict) and "felt_mass" in metrics):
@@ -204,8 +198,58 @@ def safe_terms(metrics, obj: Objective, smooth: bool = False) -> tuple[dict, jax
     ok = ok & (jnp.all(finite, axis=-1) if name == "felt_mass" else finite)
   safe = {name: jnp.where(ok[..., None] if name == "felt_mass" else ok, v, jnp.ones_like(v))
           for name, v in values.items()}
+  return safe, ok
+
+
+def safe_terms(metrics, obj: Objective, smooth: bool = False) -> tuple[dict, jax.Array]:
+  """The terms of J per rollout (`terms`; `smooth`: the kernel-smoothed hinges over the
+  rollouts that count), 0 where the rollout does not count, and which rollouts count ((B,)
+  or () bool: stable, started where asked, finite figures).
+
+  The double select: a failed rollout's figures are replaced before the terms are computed,
+  so their NaN or infinite partials never meet the zero cotangent (0 * NaN = NaN).
+
+  Raises:
+    ValueError: `kind` unknown, or "constrained" without `felt_mass` in the metrics.
+  """
+  safe, ok = _safe_figures(metrics, obj)
   parts = terms(safe, obj, ok if smooth else None)
   return {k: jnp.where(ok, v, 0.0) for k, v in parts.items()}, ok
+
+
+def t_quantile(p: float, dof: int) -> float:
+  """Student's t quantile (Cornish-Fisher expansion about the normal's, to 1/dof^3: within
+  4e-3 of the exact value at dof >= 4 for p <= 0.975), numpy, for static sizes."""
+  from statistics import NormalDist
+  z = NormalDist().inv_cdf(p)
+  v = float(max(dof, 1))
+  return (z + (z ** 3 + z) / (4 * v) + (5 * z ** 5 + 16 * z ** 3 + 3 * z) / (96 * v ** 2)
+          + (3 * z ** 7 + 19 * z ** 5 + 17 * z ** 3 - 15 * z) / (384 * v ** 3))
+
+
+def prediction_bound(x: jax.Array, ok: jax.Array, confidence: float = 0.95) -> jax.Array:
+  """() the one-sided `confidence` prediction bound of x on a new rollout from the n = B
+  rollouts (x (B,), `ok` (B,) bool: the ones that count): `mean + t s sqrt(1 + 1/n)`, t
+  Student's quantile with n - 1 degrees of freedom (a normal model of x over frames)."""
+  n_static = x.shape[0]
+  w = ok.astype(x.dtype)
+  n = jnp.maximum(jnp.sum(w), 1.0)
+  mean = jnp.sum(w * x) / n
+  var = jnp.sum(w * jnp.square(x - mean)) / jnp.maximum(n - 1.0, 1.0)
+  pos = var > 0  # sqrt's partial stays finite at 0
+  sd = jnp.where(pos, jnp.sqrt(jnp.where(pos, var, 1.0)), 0.0)
+  return mean + t_quantile(confidence, n_static - 1) * sd * jnp.sqrt(1.0 + 1.0 / n)
+
+
+def _bound_terms(safe: dict, ok, obj: Objective) -> dict:
+  """The constrained objective's hinge terms on the 95 % prediction bound of each figure over
+  the batch (`prediction_bound`): () each."""
+  felt = jnp.max(safe["felt_mass"], axis=-1)
+  hinge = lambda x, budget: obj.penalty * jnp.square(jnp.maximum(  # noqa: E731
+      prediction_bound(x / budget, ok) - 1.0, 0.0))
+  return {"tracking_excess": hinge(safe["tracking_error"], obj.tracking_budget),
+          "placement_excess": hinge(safe["release_tracking"], obj.placement_budget),
+          "felt_mass_excess": hinge(felt, obj.felt_mass_max)}
 
 
 def per_rollout(metrics, obj: Objective) -> jax.Array:
@@ -225,14 +269,21 @@ def per_rollout(metrics, obj: Objective) -> jax.Array:
   return jnp.where(ok, j, jnp.asarray(obj.failure_penalty, j.dtype))
 
 
-def batch_value(metrics, obj: Objective, weights=None, smooth: bool = False) -> jax.Array:
+def batch_value(metrics, obj: Objective, weights=None, smooth: bool = False,
+                bound: bool = False) -> jax.Array:
   """() the mean of J over a batch, with each term's mean weighted by `weights` (n_terms,)
   in `TERMS[obj.kind]`'s order (None: ones, the mean of `per_rollout`). `weights` = a unit
   vector gives one term's mean, whose gradient is that term's: J = sum of the terms' means
   + failure_penalty x the failed fraction (a constant). `smooth` ("constrained"): the
   squared hinges kernel-smoothed over the batch (`smoothed_hinge`), an estimate of their
-  mean on new frames; False: the plain mean of `per_rollout`."""
+  mean on new frames; `bound` ("constrained"): each squared hinge taken once, on the
+  figure's 95 % prediction bound for a new frame (`prediction_bound`: the budgets hold on
+  19 new frames in 20); neither: the plain mean of `per_rollout`."""
   parts, ok = safe_terms(metrics, obj, smooth)
-  means = jnp.stack([jnp.mean(parts[k]) for k in TERMS[obj.kind]])
+  means = {k: jnp.mean(parts[k]) for k in TERMS[obj.kind]}
+  if bound and obj.kind == "constrained":
+    safe, _ = _safe_figures(metrics, obj)
+    means.update(_bound_terms(safe, ok, obj))
+  means = jnp.stack([means[k] for k in TERMS[obj.kind]])
   w = jnp.ones_like(means) if weights is None else jnp.asarray(weights, means.dtype)
   return jnp.dot(w, means) + obj.failure_penalty * jnp.mean(1.0 - ok.astype(means.dtype))

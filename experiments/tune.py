@@ -11,7 +11,8 @@ theta starts at the config's R (`tune.init = "config"`) or at the constant grid'
 on the training frames ("grid_best"). J is the mean over fixed frames, partners (they follow
 the learned reference, as in `paper`) and noise: deterministic in theta; a failed rollout
 scores `objective.failure_penalty`; `tune.smooth_constraints`: its squared hinges smoothed
-by a Gaussian kernel over the rollouts (`objective.smoothed_hinge`; the report's J is plain).
+by a Gaussian kernel over the rollouts (`objective.smoothed_hinge`), `tune.chance_constraints`:
+each taken on the figure's 95 % prediction bound for a new frame (the report's J is plain).
 
 Steps (a trust region): optax proposes `theta' = theta + s * update(grad)`, trust factor s
 (initially 1). theta' is accepted when its J is finite and not above theta's and no more of
@@ -130,10 +131,11 @@ def _optimizer(name: str, learning_rate: float):
 def make_tuner(ev: pipeline.Evaluator, *, parameterization: str, optimizer: str,
                learning_rate: float, n_devices: int, chunk_size: int | None = None,
                fast_compile: bool = False, n_basis: int = 1, smooth: bool = False,
-               plant: pipeline.Evaluator | None = None) -> Tuner:
+               bound: bool = False, plant: pipeline.Evaluator | None = None) -> Tuner:
   """Builds the jitted pieces of a tuning run (see `Tuner`); `chunk_size`: rollouts vmapped
   at once per device (None: all); `n_basis`: J of "time_basis"; `smooth`: the training J's
-  hinges kernel-smoothed over the batch (`objective.batch_value`); `plant`: the Evaluator
+  hinges kernel-smoothed over the batch, `bound`: on the figures' prediction bounds
+  (`objective.batch_value`); `plant`: the Evaluator
   whose rollouts the gradient runs on (`sims.robots.shaped`, `tune.gradient = "shaped"`;
   None: the arm's, `ev`)."""
   mesh = sharding.batch_mesh(n_devices)
@@ -160,7 +162,7 @@ def make_tuner(ev: pipeline.Evaluator, *, parameterization: str, optimizer: str,
     if offsets is not None:
       m = {**m, **{k: m[k] + offsets[k] for k in CORRECTED},
            "finite": m["finite"] & offsets["arm_counts"]}
-    return objective.batch_value(m, ev.scoring, weights, smooth)
+    return objective.batch_value(m, ev.scoring, weights, smooth, bound)
 
   def loss(theta, model, batch, weights, offsets):
     m = grad_figures(cost(theta), model, batch)
@@ -207,15 +209,26 @@ def tuner_for(ctx: pipeline.Context, times) -> tuple[pipeline.Evaluator, Tuner]:
     env = dataclasses.replace(ctx.env, checkpoint=tu.checkpoint)
     ev = pipeline.Evaluator.from_config(config, times, env)
     plant = None
-    if tu.gradient == "shaped":
+    if gradient_on(config) == "shaped":
       plant = dataclasses.replace(ev, env=sims.robots.shaped.from_arm(
           env, checkpoint=tu.checkpoint))
     n_devices = pipeline.check_devices(tu.n_devices, "tune.n_devices")
     return ev, make_tuner(ev, parameterization=tu.parameterization, optimizer=tu.optimizer,
                           learning_rate=tu.learning_rate, n_devices=n_devices,
                           n_basis=tu.n_basis, fast_compile=config.experiment.fast_compile,
-                          smooth=tu.smooth_constraints, plant=plant)
+                          smooth=tu.smooth_constraints, bound=tu.chance_constraints,
+                          plant=plant)
   return _TUNERS.get((config, tuple(float(t) for t in times)), make)
+
+
+def gradient_on(config) -> str:
+  """"shaped" or "arm": `tune.gradient`, with "auto" resolved (shaped where the arm's closed
+  loop is Eq. (16): an arm with inertia shaping feeding back the compensated force)."""
+  g, ro = config.tune.gradient, config.rollout
+  if g != "auto":
+    return g
+  exact = ro.robot != "planar" and ro.inertia_shaping and ro.force_feedback == "compensated"
+  return "shaped" if exact else "arm"
 
 
 def clear_tuners() -> None:
@@ -355,6 +368,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
     with progress.bar("tune", tu.steps) as bar:
       rec = optimize(st.tuner, first, st.model, st.train, tu.steps, guard=guard, bar=bar,
                      validation=st.validation)
+    rec["gradient"] = gradient_on(config)
     cands = candidates(config, st.tuner, theta0, rec["last"].theta, dtype)
     report, heldout_j = {}, {}
     parts = (("train", st.train), ("validation", st.validation), ("heldout", st.heldout))

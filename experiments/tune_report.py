@@ -99,7 +99,7 @@ def summary(config, st, scoring, rec: dict, report: dict, heldout_j: dict, gradi
       "n_components": config.model.n_components, "em_converged": st.em_converged,
       "n_devices": st.n_devices, "steps": tu.steps, "optimizer": tu.optimizer,
       "parameterization": tu.parameterization, "n_basis": tu.n_basis,
-      "gradient": tu.gradient, "arm_runs": rec.get("arm_runs", len(seconds)),
+      "gradient": rec.get("gradient", tu.gradient), "arm_runs": rec.get("arm_runs", len(seconds)),
       "stopped_at_step": rec.get("stopped_at"),
       "n_rejected_by_plant": sum(r.get("reason") == "plant" for r in rec["rejected"]),
       "objective": {"definition": objective.describe(scoring), **scoring._asdict()},

@@ -227,6 +227,37 @@ def test_smoothed_hinge_is_the_kernel_estimate_and_the_plain_hinge_in_the_limit(
   assert np.all(np.isfinite(g)) and float(same(jnp.full(3, -0.1))) == 0.0
 
 
+def test_prediction_bound_is_students_and_the_chance_constrained_j_uses_it():
+  """`objective.prediction_bound`: mean + t_{0.95, n-1} s sqrt(1 + 1/n) over the rollouts
+  that count (scipy's t quantile), finite gradients at zero spread; `batch_value(bound=True)`
+  is the partner's mean plus each squared hinge once, on the bound."""
+  from scipy import stats
+
+  from experiments import objective
+  rng = np.random.default_rng(4)
+  x = jnp.asarray(np.concatenate([rng.normal(0.8, 0.1, 8), [50.0]]))
+  ok = jnp.asarray([True] * 8 + [False])
+  x8 = np.asarray(x[:8])
+  want = x8.mean() + stats.t.ppf(0.95, 8) * x8.std(ddof=1) * np.sqrt(1 + 1 / 8)
+  # n - 1 = 8 degrees of freedom: B = 9 rollouts, one failed
+  assert float(objective.prediction_bound(x, ok)) == pytest.approx(want, rel=2e-3)
+  g = jax.grad(lambda v: objective.prediction_bound(v, jnp.ones(3, bool)))(jnp.full(3, 0.5))
+  assert np.all(np.isfinite(np.asarray(g)))
+  obj = objective.Objective(kind="constrained", tracking_budget=1.0, placement_budget=1.0,
+                            felt_mass_max=2.0, penalty=10.0, duration=1.0, force_scale=1.0)
+  n = 6
+  m = {"tracking_error": jnp.asarray(rng.uniform(0.7, 1.0, n)),
+       "release_tracking": jnp.full(n, 0.1), "human_effort": jnp.asarray(rng.uniform(1, 2, n)),
+       "felt_mass": jnp.ones((n, 3)), "finite": jnp.ones(n, bool), "ik_ok": jnp.ones(n, bool)}
+  e = np.asarray(m["tracking_error"])
+  bound = e.mean() + stats.t.ppf(0.95, n - 1) * e.std(ddof=1) * np.sqrt(1 + 1 / n)
+  want = np.mean(np.asarray(m["human_effort"])) + 10.0 * max(bound - 1.0, 0.0) ** 2
+  assert bound > 1.0 > e.max()  # no training rollout over the budget, the bound over it
+  assert float(objective.batch_value(m, obj, bound=True)) == pytest.approx(want, rel=1e-3)
+  assert float(objective.batch_value(m, obj)) == pytest.approx(
+      np.mean(np.asarray(m["human_effort"])), rel=1e-12)
+
+
 def test_felt_mass_is_averaged_over_the_carry():
   import sims
   from experiments import objective
