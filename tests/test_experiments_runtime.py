@@ -245,3 +245,23 @@ def test_ctrl_c_in_the_python_api_returns_within_seconds(tmp_path):
   assert "interrupted" in stdout, stderr
   assert elapsed < 10.0, elapsed
   assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["log.txt"]
+
+
+def test_setup_asks_for_full_float32_matrix_products(monkeypatch):
+  """`runtime.setup()` sets jax's default matmul precision to "highest" (TF32 on GPUs changed
+  the phase study's placements 2x, docs/runtime.md), unless the user set the variable."""
+  import jax
+
+  from tpgmm_jax import runtime
+  saved = jax.config.jax_default_matmul_precision
+  try:
+    monkeypatch.delenv("JAX_DEFAULT_MATMUL_PRECISION", raising=False)
+    jax.config.update("jax_default_matmul_precision", "tensorfloat32")
+    runtime.setup()
+    assert jax.config.jax_default_matmul_precision == "highest"
+    monkeypatch.setenv("JAX_DEFAULT_MATMUL_PRECISION", "tensorfloat32")
+    jax.config.update("jax_default_matmul_precision", "tensorfloat32")
+    runtime.setup()
+    assert jax.config.jax_default_matmul_precision == "tensorfloat32"
+  finally:
+    jax.config.update("jax_default_matmul_precision", saved)

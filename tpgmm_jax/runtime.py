@@ -12,7 +12,15 @@ call `setup()` before their first computation. It sets, only where the user chos
    the pieces on it, so as many concurrent LAPACK calls as the pool has threads hang the run
    (every thread in `ParallelBatchMap -> BlockingCounter::Wait`).
 
-XLA and the CPU client read both when jax's first backend starts (not when jax is imported).
+3. `jax_default_matmul_precision = "highest"`: on GPUs JAX's default runs float32 matrix
+   products in TF32 (a 10-bit mantissa). `tpgmm_jax`'s own products ask for HIGHEST, but
+   MJX's physics and the online phase model do not: on an H100 the phase study's placement
+   error doubled (0.81 -> 1.64 cm) and its moved-target worst case went from 1.8 to 8.7 cm
+   in TF32, and matched the CPU's figures to the digit at "highest" (benchmarks/RESULTS.md,
+   2026-12-22). No effect on the CPU.
+
+XLA and the CPU client read the first two when jax's first backend starts (not when jax is
+imported); the third is a jax setting, read when a function is traced.
 When a backend already runs without the flag on a jaxlib that needs it, `setup` says so once
 on stderr: the run goes on, slowly, never silently.
 """
@@ -40,7 +48,8 @@ def needs_flag() -> bool:
 
 def setup(stream=None) -> bool:
   """Sets `PJRT_NPROC` and, for jaxlib 0.10.x, the CPU fusion-emitter flag (module docstring)
-  if no jax backend has started yet; idempotent.
+  if no jax backend has started yet, and float32 matrix products at full precision (unless
+  `JAX_DEFAULT_MATMUL_PRECISION` is set); idempotent.
 
   Returns:
     True when the process runs with the settings it needs (set now, earlier, or not needed);
@@ -48,6 +57,8 @@ def setup(stream=None) -> bool:
     default stderr).
   """
   global _warned
+  if "JAX_DEFAULT_MATMUL_PRECISION" not in os.environ:
+    jax.config.update("jax_default_matmul_precision", "highest")
   flags = os.environ.get("XLA_FLAGS", "")
   if not xla_bridge.backends_are_initialized():
     if "PJRT_NPROC" not in os.environ and "NPROC" not in os.environ:
