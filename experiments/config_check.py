@@ -86,6 +86,16 @@ def from_dict(raw: dict) -> Config:
   return check_consistency(Config(**built))
 
 
+def gradient_on(config) -> str:
+  """"shaped" or "arm": `tune.gradient`, with "auto" resolved (shaped where the arm's closed
+  loop is Eq. (16): an arm with inertia shaping feeding back the compensated force)."""
+  g, ro = config.tune.gradient, config.rollout
+  if g != "auto":
+    return g
+  exact = ro.robot != "planar" and ro.inertia_shaping and ro.force_feedback == "compensated"
+  return "shaped" if exact else "arm"
+
+
 def check_consistency(config: Config) -> Config:
   """Cross-key checks, after each key was checked on its own."""
   if config.demos.source == "npz" and not config.demos.path:

@@ -17,6 +17,7 @@ import os
 from typing import NamedTuple
 
 from experiments.config import Config, ConfigError
+from experiments.config_check import gradient_on
 
 BASE_BYTES = 1.4e9  # the process with jax, MuJoCo and the compiled programs
 BYTES_PER_LANE_STEP = 3.3e3  # float32; a lane's trajectory, gains and temporaries per step
@@ -27,6 +28,10 @@ S_PER_PHYSICS_STEP = 63e-6  # one lane's physics step (MJX on the CPU), s
 S_PER_CONTROLLER_STEP = 0.33e-3  # one frame set's GMR and CARE at one control step, s
 COMPILE_S = 25.0  # the teacher's, the controllers' and the rollouts' traces and compiles
 GRADIENT_COST = 15.0  # a tune step's rollout with its gradient (checkpointed), in rollouts
+# a tune step with the plant's gradient (`tune.gradient = "shaped"`): the arm's forward pass
+# where the plant accepts, plus the plant's passes (the small CPU case: 3.9 s a step for 8
+# rollouts, 1.5 x their forward pass)
+PLANT_STEP_COST = 1.5
 
 
 class Estimate(NamedTuple):
@@ -58,7 +63,8 @@ def estimate(config: Config, duration: float, n_devices: int = 1) -> Estimate:
     tu = config.tune
     lanes = math.ceil(tu.n_train_frames / n_devices) * (1 if tu.checkpoint else 4)
     evaluated = (tu.n_train_frames + tu.n_heldout_frames) * (2 + len(tu.grid_r))
-    rollouts = round(tu.steps * tu.n_train_frames * GRADIENT_COST) + evaluated
+    cost = GRADIENT_COST if gradient_on(config) == "arm" else PLANT_STEP_COST
+    rollouts = round(tu.steps * tu.n_train_frames * cost) + evaluated
     frame_sets, key = rollouts, "tune.n_train_frames"
   else:
     pt = config.perturbation

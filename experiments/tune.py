@@ -45,6 +45,7 @@ import sims
 import tpgmm_jax as tg
 from experiments import compiling, evaluation, memo, objective, pipeline, sharding, watchdog
 from experiments.config import ConfigError
+from experiments.config_check import gradient_on
 from experiments.tune_report import (  # noqa: F401  (paired_improvement: the tests')
     batch_report, markdown, paired_improvement, summary, term_gradients, training_objective)
 from experiments.tune_steps import (  # noqa: F401
@@ -219,16 +220,6 @@ def tuner_for(ctx: pipeline.Context, times) -> tuple[pipeline.Evaluator, Tuner]:
                           smooth=tu.smooth_constraints, bound=tu.chance_constraints,
                           plant=plant)
   return _TUNERS.get((config, tuple(float(t) for t in times)), make)
-
-
-def gradient_on(config) -> str:
-  """"shaped" or "arm": `tune.gradient`, with "auto" resolved (shaped where the arm's closed
-  loop is Eq. (16): an arm with inertia shaping feeding back the compensated force)."""
-  g, ro = config.tune.gradient, config.rollout
-  if g != "auto":
-    return g
-  exact = ro.robot != "planar" and ro.inertia_shaping and ro.force_feedback == "compensated"
-  return "shaped" if exact else "arm"
 
 
 def clear_tuners() -> None:

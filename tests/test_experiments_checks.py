@@ -177,7 +177,8 @@ def test_oversize_run_is_refused_before_compiling(tmp_path, capsys):
                                           ("tune", 3600, 1e6)])
 def test_estimate_of_the_shipped_configs_on_the_cpu(name, lo, hi):
   """The shipped quickstart in a minute or so; the shipped sweep and tune hours (the issue
-  measured about 13 h and 5 h on a 2-core CPU); each within a few GB."""
+  measured about 13 h and 5 h on a 2-core CPU; the tune, with the plant's gradient, is
+  mostly its evaluation of 9 R on 320 frames now); each within a few GB."""
   config, _ = config_lib.load(name)
   est = estimate.estimate(config, config.demos.duration)
   assert lo <= est.seconds <= hi, estimate.clock(est.seconds)

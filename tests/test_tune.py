@@ -24,6 +24,7 @@ WAM_TINY = ("experiment.dtype=float64", "experiment.fast_compile=true", "demos.n
             "tune.n_heldout_frames=1", "tune.n_devices=1", "tune.checkpoint=false",
             "record.enabled=false", "tune.parameterization=log_diag",
             "tune.gradient=arm",  # the MJX pipeline's own gradient (the plant's: its own test)
+            "tune.chance_constraints=false",  # J = the mean of the per-rollout objective
             # 2 demonstrations of a 6 s carry do not resolve the paper's 2 mm / 10 cm/s
             # floors (5.7 % of the steps saturated): the 1 cm / 3 cm/s / 0.5 N ones
             "control.cov_floor=[1e-4, 1e-3, 0.25]")
