@@ -2,6 +2,10 @@
 
   theta -> R_t -> impedance_gains (Eqs. 18-22) -> MJX rollouts -> J (`experiments.objective`)
 
+with the gradient through the MJX rollouts (`tune.gradient = "arm"`) or through the arm's
+task-space plant of Eq. (16) (`sims.robots.shaped`, "shaped"; "auto": where the arm's loop
+is Eq. (16)), corrected at each accepted theta to the arm's figures (`tune_steps`).
+
 The TP-GMM is learned once (EM). R is parameterized without constraints
 (`tune.parameterization`, `tpgmm_jax.cost`): "log_diag" `R = diag(exp(theta))`, theta (6,);
 "cholesky" `R = L L^T`, `L = tril(theta, -1) + diag(exp(diag(theta)))`, theta (6, 6);
@@ -19,7 +23,8 @@ Steps (a trust region): optax proposes `theta' = theta + s * update(grad)`, trus
 its rollouts fail; with a validation split (the last `tune.n_validation_frames` of the
 `tune.n_train_frames`; the gradient sees the others) also only when the validation frames' J
 (a forward pass) does not rise and no more of them fail: early stopping. Otherwise s halves
-and a new step is proposed from theta; after an accepted step s doubles, up to 1.
+and a new step is proposed from theta; after an accepted step s doubles, up to 1. The run
+stops once s < `tune_steps.MIN_TRUST` (converged).
 
 Reported: J and the validation J after each step, the rejected steps and why, each term of J
 before and after, dJ_term/dlog R_ii at the start, and on `tune.n_heldout_frames` held-out
