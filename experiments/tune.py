@@ -357,7 +357,8 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
       jac = {}
       for k, name in enumerate(terms):
         w = jnp.zeros(len(terms), theta0.dtype).at[k].set(1.0)
-        jac[name] = np.asarray(st.tuner.value_and_grad(theta0, st.model, st.train, w)[1])
+        jac[name] = np.asarray(st.tuner.value_and_grad(theta0, st.model, st.train, w,
+                                                         first.offsets)[1])
         bar.update(1, info=name)
       jacobian_s = time.perf_counter() - t0
       guard.kick()

@@ -83,8 +83,10 @@ def evaluate_at(tuner, theta, opt_state, model, batch, plant_figures=None) -> St
     return Step(theta, opt_state, float(value), grad, _failed(m), m)
   m = jax.block_until_ready(tuner.evaluate(tuner.cost(theta), model, batch))
   value = float(tuner.score(m))
-  if plant_figures is None:
-    plant_figures = tuner.plant_value(theta, model, batch, None)[1]
+  if plant_figures is None:  # zero offsets: the program the proposals' checks run
+    zeros = {k: jnp.zeros_like(jnp.asarray(m[k])) for k in CORRECTED}
+    zeros["arm_counts"] = jnp.ones(jnp.shape(m["tracking_error"]), bool)
+    plant_figures = tuner.plant_value(theta, model, batch, zeros)[1]
   offsets = plant_offsets(m, plant_figures)
   (plant_value, _), grad = jax.block_until_ready(
       tuner.value_and_grad(theta, model, batch, None, offsets))
