@@ -26,3 +26,6 @@ def test_library_snippet_runs_as_written():
   ref = np.asarray(gains.reference)
   np.testing.assert_allclose(ref[0, :3], scope["origins"][0], atol=0.05)
   np.testing.assert_allclose(ref[-1, :3], scope["origins"][1], atol=0.05)
+  # a person can move it: the felt mass 1 / (1 - K^F) is bounded (lambda_max(sym K^F) <= 0.9)
+  kf = np.asarray(gains.force_gain, np.float64)
+  assert np.linalg.eigvalsh(0.5 * (kf + np.swapaxes(kf, 1, 2))).max() <= 0.9 + 1e-5
