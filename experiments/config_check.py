@@ -86,14 +86,21 @@ def from_dict(raw: dict) -> Config:
   return check_consistency(Config(**built))
 
 
+def plant_is_exact(rollout) -> bool:
+  """Whether the rollout's closed loop is Eq. (16), the task-space plant `sims.robots.shaped`
+  stands for: an arm (not the planar robot) with inertia shaping, fed back the compensated
+  force."""
+  return (rollout.robot != "planar" and rollout.inertia_shaping
+          and rollout.force_feedback == "compensated")
+
+
 def gradient_on(config) -> str:
-  """"shaped" or "arm": `tune.gradient`, with "auto" resolved (shaped where the arm's closed
-  loop is Eq. (16): an arm with inertia shaping feeding back the compensated force)."""
-  g, ro = config.tune.gradient, config.rollout
+  """"shaped" or "arm": `tune.gradient`, with "auto" resolved (shaped where
+  `plant_is_exact`)."""
+  g = config.tune.gradient
   if g != "auto":
     return g
-  exact = ro.robot != "planar" and ro.inertia_shaping and ro.force_feedback == "compensated"
-  return "shaped" if exact else "arm"
+  return "shaped" if plant_is_exact(config.rollout) else "arm"
 
 
 def check_consistency(config: Config) -> Config:
@@ -126,14 +133,11 @@ def check_consistency(config: Config) -> Config:
   if config.tune.smooth_constraints and config.tune.chance_constraints:
     raise ConfigError("tune.chance_constraints: one estimate of the budgets on new frames at a "
                       "time; tune.smooth_constraints is on too")
-  if config.experiment.kind == "tune" and config.tune.gradient == "shaped":
-    if ro.robot == "planar":
-      raise ConfigError("tune.gradient: 'shaped' is an arm's task-space plant; the planar robot "
-                        "is its own (a point mass): expected 'arm'")
-    if not ro.inertia_shaping or ro.force_feedback != "compensated":
-      raise ConfigError("tune.gradient: 'shaped' takes the gradient on Eq. (16)'s plant, which "
-                        "needs rollout.inertia_shaping = true and rollout.force_feedback = "
-                        "'compensated'")
+  if (config.experiment.kind == "tune" and config.tune.gradient == "shaped"
+      and not plant_is_exact(ro)):
+    raise ConfigError("tune.gradient: 'shaped' takes the gradient on an arm's Eq. (16) plant, "
+                      "which needs rollout.robot an arm (wam, arm3), rollout.inertia_shaping = "
+                      "true and rollout.force_feedback = 'compensated'; expected 'arm' or 'auto'")
   if config.model.path and config.experiment.kind == "sweep":
     raise ConfigError("model.path: not used by sweeps (they fit every K of sweep.n_components)")
   if config.rollout.control_dt < config.rollout.physics_dt:

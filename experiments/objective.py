@@ -32,6 +32,7 @@ that does not count (unstable, or its initial pose not reached: `counts`) scores
 `failure_penalty`: the mean over a batch is always over every rollout.
 """
 
+import statistics
 from typing import NamedTuple
 
 import jax
@@ -220,8 +221,7 @@ def safe_terms(metrics, obj: Objective, smooth: bool = False) -> tuple[dict, jax
 def t_quantile(p: float, dof: int) -> float:
   """Student's t quantile (Cornish-Fisher expansion about the normal's, to 1/dof^3: within
   4e-3 of the exact value at dof >= 4 for p <= 0.975), numpy, for static sizes."""
-  from statistics import NormalDist
-  z = NormalDist().inv_cdf(p)
+  z = statistics.NormalDist().inv_cdf(p)
   v = float(max(dof, 1))
   return (z + (z ** 3 + z) / (4 * v) + (5 * z ** 5 + 16 * z ** 3 + 3 * z) / (96 * v ** 2)
           + (3 * z ** 7 + 19 * z ** 5 + 17 * z ** 3 - 15 * z) / (384 * v ** 3))

@@ -365,7 +365,6 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
     with progress.bar("tune", tu.steps) as bar:
       rec = optimize(st.tuner, first, st.model, st.train, tu.steps, guard=guard, bar=bar,
                      validation=st.validation)
-    rec["gradient"] = gradient_on(config)
     cands = candidates(config, st.tuner, theta0, rec["last"].theta, dtype)
     report, heldout_j = {}, {}
     parts = (("train", st.train), ("validation", st.validation), ("heldout", st.heldout))

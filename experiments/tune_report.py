@@ -7,6 +7,7 @@ rollouts resampled jointly by the bootstrap, so the spread the draws share cance
 import numpy as np
 
 from experiments import objective, stats
+from experiments.config_check import gradient_on
 
 # Per-rollout figures reported for a batch (means over the rollouts that count).
 FIGURES = ("placement_error", "reference_miss", "release_tracking", "tracking_error",
@@ -99,8 +100,8 @@ def summary(config, st, scoring, rec: dict, report: dict, heldout_j: dict, gradi
       "n_components": config.model.n_components, "em_converged": st.em_converged,
       "n_devices": st.n_devices, "steps": tu.steps, "optimizer": tu.optimizer,
       "parameterization": tu.parameterization, "n_basis": tu.n_basis,
-      "gradient": rec.get("gradient", tu.gradient), "arm_runs": rec.get("arm_runs", len(seconds)),
-      "stopped_at_step": rec.get("stopped_at"),
+      "gradient": gradient_on(config), "arm_runs": rec["arm_runs"],
+      "stopped_at_step": rec["stopped_at"],
       "n_rejected_by_plant": sum(r.get("reason") == "plant" for r in rec["rejected"]),
       "objective": {"definition": objective.describe(scoring), **scoring._asdict()},
       "objective_history": rec["history"], "n_failed_history": rec["n_failed"],

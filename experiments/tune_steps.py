@@ -83,10 +83,8 @@ def evaluate_at(tuner, theta, opt_state, model, batch, plant_figures=None) -> St
     return Step(theta, opt_state, float(value), grad, _failed(m), m)
   m = jax.block_until_ready(tuner.evaluate(tuner.cost(theta), model, batch))
   value = float(tuner.score(m))
-  if plant_figures is None:  # zero offsets: the program the proposals' checks run
-    zeros = {k: jnp.zeros_like(jnp.asarray(m[k])) for k in CORRECTED}
-    zeros["arm_counts"] = jnp.ones(jnp.shape(m["tracking_error"]), bool)
-    plant_figures = tuner.plant_value(theta, model, batch, zeros)[1]
+  if plant_figures is None:  # zero offsets, the proposals' program (only its figures count)
+    plant_figures = tuner.plant_value(theta, model, batch, plant_offsets(m, m))[1]
   offsets = plant_offsets(m, plant_figures)
   (plant_value, _), grad = jax.block_until_ready(
       tuner.value_and_grad(theta, model, batch, None, offsets))
@@ -126,6 +124,7 @@ def optimize(tuner, cur: Step, model, train, steps: int, *, guard, bar=None,
     cand_val = None
     if tuner.plant_value is None:
       cand = evaluate_at(tuner, theta_c, state_c, model, train)
+      arm_runs += 1
       ok, reason = _acceptable(cand, cur), "train"
     else:
       plant_j, plant_m = tuner.plant_value(theta_c, model, train, cur.offsets)
