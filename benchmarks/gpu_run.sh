@@ -6,6 +6,7 @@
 #   bash benchmarks/gpu_run.sh care_path em_fast lqr care_path_cb  # issue 24: CARE solves/s on
 #     trajectories (per-step vs path), EM methods, DiffMPC's LQ problem
 #   bash benchmarks/gpu_run.sh sweep tune_run   # the shipped sweep and tune (bench_sweep.py)
+#   bash benchmarks/gpu_run.sh compile_opts   # the sweep program's compile per XLA option (bench_compile.py)
 #   bash benchmarks/gpu_run.sh tune tune_cb   # bench_tune.py (tune_cb: CUDA-graph while loops)
 #   bash benchmarks/gpu_run.sh tests     # the test suite on the GPU (run it alone: ~10 min cap)
 # Each stage's log goes to $OUT/<stage>.log (or ./runs/gpu if OUT is unset); `tests` also
@@ -65,6 +66,8 @@ for stage in "$@"; do
     rollout) cmd="python3 benchmarks/bench_rollout.py --batch 1024 4096 16384 65536 --grad-batch 1024" ;;
     sweep)   limit="${STAGE_TIMEOUT:-500}"  # the shipped sweep, figures per point
              cmd="python3 benchmarks/bench_sweep.py --stage sweep ${SWEEP_ARGS:-}" ;;
+    compile_opts) limit="${STAGE_TIMEOUT:-330}"  # the sweep program's compile under XLA's options
+             cmd="python3 benchmarks/bench_compile.py --variants ${COMPILE_VARIANTS:-autotune0,fast,default} ${SWEEP_ARGS:-}" ;;
     scaling) cmd="python3 benchmarks/bench_scaling.py" ;;
     tune)    cmd="python3 benchmarks/bench_tune.py --steps 3 ${TUNE_ARGS:-}" ;;
     tune_cb) cmd="env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL python3 benchmarks/bench_tune.py --steps 3 ${TUNE_ARGS:-}" ;;

@@ -270,15 +270,40 @@ def partners(ctx: pipeline.Context, refs, origins, duration: float):
   return jax.tree.map(lambda *xs: jnp.stack(xs), *per_k)
 
 
-def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
-  """Runs the sweep; writes `sweep.csv` in `out_dir`; returns the metrics (module docstring)."""
+class Setup(NamedTuple):
+  """What a sweep's rollouts need, built by `setup`: the grid, the control times, the
+  Evaluator, the push, the compiled-once program and its inputs padded to `n_calls` calls
+  of `size` points (the last padded with copies of the last point), the EM results and the
+  set-up's wall time (EM, references, partners)."""
+
+  demos: object
+  grid: Grid
+  times: np.ndarray
+  ev: Evaluator
+  push: Push
+  program: object
+  inputs: Inputs
+  size: int
+  n_calls: int
+  info: object
+  bic: object
+  setup_s: float
+
+  def chunk(self, lo: int) -> Inputs:
+    """The inputs of the call starting at padded point `lo` (`size` points)."""
+    return self.inputs._replace(k_index=self.inputs.k_index[lo:lo + self.size],
+                                cost=self.inputs.cost[lo:lo + self.size])
+
+
+def setup(ctx: pipeline.Context, progress, n_devices: int) -> Setup:
+  """Demonstrations, EM for every K, references and partners, the program (module docstring)."""
   config, dtype = ctx.config, ctx.dtype
   sw, md = config.sweep, config.model
-  n_devices = pipeline.check_devices(sw.n_devices, "sweep.n_devices")
   with progress.stage("demonstrations"):
     demos = pipeline.demonstrations(ctx)
-  grid, times, origins, rotations, keys = prepare(ctx, demos)
-  ev = Evaluator.from_config(config, times, ctx.env)
+  with progress.stage(f"new frames ({sw.n_rollouts})"):
+    grid, times, origins, rotations, keys = prepare(ctx, demos)
+    ev = Evaluator.from_config(config, times, ctx.env)
   duration = float(times[-1])
   push = push_of(config, times, sw.n_rollouts)
   fit, refs_of, program = programs_for(config, ev, push, n_devices)
@@ -292,34 +317,45 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
     refs = jax.block_until_ready(refs_of(models, f(origins), f(rotations)))
     humans = partners(ctx, refs, origins, duration)
   setup_s = time.perf_counter() - t_setup
-  n_total = len(grid.r) * sw.n_rollouts
-  n_pushed = len(grid.r) * len(push.axes) * push.n
-  # The points go through one compiled program in chunks of equal size (the last padded
-  # with copies of the last point, dropped after): a progress line with an ETA per chunk,
-  # and Ctrl-C stops between chunks.
+  # The points go through one compiled program in calls of equal size: a progress line
+  # with an ETA per call, and Ctrl-C stops between calls.
   size = points_per_call(len(grid.r), sw.n_rollouts + len(push.axes) * push.n, sw.chunk_size,
                          n_devices)
   n_calls = -(-len(grid.r) // size)
   index = np.minimum(np.arange(n_calls * size), len(grid.r) - 1)
-  k_index, cost = jnp.asarray(grid.k_index[index]), f(grid.cost[index])
-  inputs = Inputs(models=models, k_index=k_index, cost=cost, origins=f(origins),
-                  rotations=f(rotations), humans=humans, keys=keys)
-  chunk = lambda lo, hi: inputs._replace(k_index=k_index[lo:hi], cost=cost[lo:hi])  # noqa: E731
+  inputs = Inputs(models=models, k_index=jnp.asarray(grid.k_index[index]),
+                  cost=f(grid.cost[index]), origins=f(origins), rotations=f(rotations),
+                  humans=humans, keys=keys)
+  return Setup(demos, grid, times, ev, push, program, inputs, size, n_calls, info, bic,
+               setup_s)
+
+
+def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
+  """Runs the sweep; writes `sweep.csv` in `out_dir`; returns the metrics (module docstring)."""
+  sw = ctx.config.sweep
+  n_devices = pipeline.check_devices(sw.n_devices, "sweep.n_devices")
+  st = setup(ctx, progress, n_devices)
+  demos, grid, times, ev, push, size, n_calls = (st.demos, st.grid, st.times, st.ev, st.push,
+                                                 st.size, st.n_calls)
+  info, bic, setup_s = st.info, st.bic, st.setup_s
+  n_total = len(grid.r) * sw.n_rollouts
+  n_pushed = len(grid.r) * len(push.axes) * push.n
   with progress.stage(f"compile ({n_total} rollouts, {n_pushed} pushed; {size} points a call)"):
     t0 = time.perf_counter()
-    compiled = compile_once(program, chunk(0, size))
+    compiled = compile_once(st.program, st.chunk(0))
     compile_s = time.perf_counter() - t0
   t0 = time.perf_counter()
   parts = []
-  for lo, hi in progress.chunks(f"sweep on {n_devices} device(s) (grid points)",
+  for lo, _ in progress.chunks(f"sweep on {n_devices} device(s) (grid points)",
                                 n_calls * size, size):
-    parts.append(jax.device_get(compiled(chunk(lo, hi))))
+    parts.append(jax.device_get(compiled(st.chunk(lo))))
   run_s = time.perf_counter() - t0
   out = jax.tree.map(lambda *xs: np.concatenate(xs)[:len(grid.r)], *[p[0] for p in parts])
   dev = np.concatenate([p[1] for p in parts])[:len(grid.r)]
-  cols = per_rollout_columns(out, ev.scoring.duration)
-  bic = np.asarray(bic, np.float64)
-  rows = table(grid, cols, bic, sw.confidence, sw, np.asarray(dev), push)
+  with progress.stage("statistics (intervals per point)"):
+    cols = per_rollout_columns(out, ev.scoring.duration)
+    bic = np.asarray(bic, np.float64)
+    rows = table(grid, cols, bic, sw.confidence, sw, np.asarray(dev), push)
   write_csv(rows, Path(out_dir) / "sweep.csv")
   ranked = [r for r in rows if r["ranked"]]
   top = best(rows)
