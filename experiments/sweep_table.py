@@ -71,9 +71,11 @@ def table(grid, metrics: dict, bic: np.ndarray, confidence: float, sw,
                n_not_finite=int(np.sum(~np.asarray(metrics["finite"][gi], bool))),
                n_riccati_failed=int(np.sum(~np.asarray(metrics["riccati_ok"][gi], bool))),
                bic=float(bic[grid.k_index[gi]]))
-    for name in METRICS:  # J over every rollout (a failed one scores the penalty)
-      use = np.ones_like(ok) if name == "objective" else ok
-      mean, lo, hi, _ = stats.bootstrap_interval(metrics[name][gi], use, confidence)
+    # J over every rollout (a failed one scores the penalty); the others over the valid ones
+    use = np.stack([np.ones_like(ok) if name == "objective" else ok for name in METRICS])
+    values = np.stack([np.asarray(metrics[name][gi], np.float64) for name in METRICS])
+    for name, (mean, lo, hi, _) in zip(METRICS, stats.bootstrap_intervals(values, use,
+                                                                          confidence)):
       row.update({f"{name}_mean": mean, f"{name}_ci_lo": lo, f"{name}_ci_hi": hi})
     for a, axis in enumerate(push.axes if push else ()):
       per10 = 1e3 * 10.0 / push.magnitude * np.asarray(deviations[gi, a], np.float64)

@@ -165,6 +165,23 @@ def test_bootstrap_interval_agrees_with_the_normal_one_on_normal_data():
   assert np.isnan(stats.bootstrap_interval(v[10:11], ok[10:11], 0.95)[1])  # n = 1: no CI
 
 
+def test_bootstrap_intervals_of_rows_are_the_intervals_of_each_row():
+  """The batched intervals (a sweep's table: rows sharing a valid set share one product) are
+  those of one call per row, whatever mix of valid sets, NaNs and tiny counts."""
+  from experiments import stats
+  rng = np.random.default_rng(4)
+  v = rng.lognormal(size=(6, 50))
+  ok = np.ones((6, 50), bool)
+  ok[1, :7] = False
+  v[2, 3] = np.nan
+  ok[4, 1:] = False  # n = 1
+  ok[5] = False      # n = 0
+  rows = stats.bootstrap_intervals(v, ok, 0.9)
+  for got, want in zip(rows, [stats.bootstrap_interval(v[i], ok[i], 0.9) for i in range(6)]):
+    np.testing.assert_allclose(got, want, rtol=1e-12)  # NaN where want is NaN
+  assert [r[3] for r in rows] == [50, 43, 49, 50, 1, 0]
+
+
 def test_bootstrap_interval_of_a_skewed_non_negative_metric_is_not_negative():
   """Mostly zeros and one large value (a saturation fraction, say): the normal interval's
   lower end is negative, the bootstrap's is not."""
