@@ -48,7 +48,10 @@ def main() -> None:
   config, _ = config_lib.load("sweep", ("record.enabled=false",) + tuple(args.sets))
   ctx = pipeline.resolve(config)
   t0 = time.perf_counter()
-  st = sweep.setup(ctx, progress.Progress(quiet=False), pipeline.check_devices(0, "n_devices"))
+  prog = progress.Progress(quiet=False)
+  with prog.stage("demonstrations"):
+    demos = pipeline.demonstrations(ctx)
+  st = sweep.setup(ctx, demos, prog, pipeline.check_devices(0, "n_devices"))
   say(f"set-up (demonstrations, EM, references, partners): {time.perf_counter() - t0:.1f} s")
   inputs = st.chunk(0)
   t0 = time.perf_counter()

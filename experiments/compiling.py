@@ -11,11 +11,16 @@ import functools
 # XLA CPU/GPU options that trade run time for compile time.
 FAST_COMPILE_OPTIONS = (("xla_backend_optimization_level", 0),
                         ("xla_llvm_disable_expensive_passes", True))
+# Every program: no GPU autotuning (the CPU ignores it). The products here are small batched
+# ones (3 x 3 to 10 x 10); trying kernels for each took 10 of the shipped sweep program's
+# 28 s compile on an H100 for a 5 % faster call (benchmarks/RESULTS.md, bench_compile.py).
+COMPILE_OPTIONS = (("xla_gpu_autotune_level", 0),)
 
 
-def compiler_options(fast_compile: bool) -> dict | None:
-  """`jax.jit`'s `compiler_options` for `experiment.fast_compile` (None: XLA's defaults)."""
-  return dict(FAST_COMPILE_OPTIONS) if fast_compile else None
+def compiler_options(fast_compile: bool) -> dict:
+  """`jax.jit`'s `compiler_options`: `COMPILE_OPTIONS`, and `FAST_COMPILE_OPTIONS` for
+  `experiment.fast_compile`."""
+  return dict(COMPILE_OPTIONS + (FAST_COMPILE_OPTIONS if fast_compile else ()))
 
 
 def xla_flags() -> str:

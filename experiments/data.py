@@ -95,12 +95,8 @@ def from_sim(config: Config, key, env) -> Demos:
   c = config.demos
   options = compiling.compiler_options(config.experiment.fast_compile)
   try:
-    # The teacher's sources of variability (`sims.demos.Variability`), from the [demos] keys
-    # of the same names where the config has them.
-    variability = sims_demos.Variability.from_keys(
-        {k: getattr(c, k) for k in sims_demos.Variability._fields if hasattr(c, k)})
     out = sims_demos.generate_demos(env, key, c.n_demos, n_samples=c.n_steps,
-                                   duration=c.duration, variability=variability,
+                                   duration=c.duration, variability=_variability(c),
                                    compiler_options=options)
   except ValueError as e:
     raise ConfigError(f"demos: {e}") from None
@@ -110,8 +106,27 @@ def from_sim(config: Config, key, env) -> Demos:
   kept = out.select(ok)  # numpy; n_dropped counts the unstable ones
   validate(kept.data, kept.A, kept.b, key="demos")
   plausibility.check(kept, config.rollout.robot, key="demos")
-  f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
-  return kept._replace(data=f64(kept.data), A=f64(kept.A), b=f64(kept.b))
+  return kept._replace(data=_f64(kept.data), A=_f64(kept.A), b=_f64(kept.b))
+
+
+def planned(config: Config, key, env) -> Demos:
+  """The simulated teacher's planned demonstrations (`sims.demos.planned_demos`) for the
+  config's sizes: what `from_sim` returns the shapes of (float64 data), not a measurement."""
+  c = config.demos
+  out = sims_demos.planned_demos(env, key, c.n_demos, n_samples=c.n_steps, duration=c.duration,
+                                 variability=_variability(c)).select(np.ones(c.n_demos, bool))
+  return out._replace(data=_f64(out.data), A=_f64(out.A), b=_f64(out.b))
+
+
+def _variability(c) -> sims_demos.Variability:
+  """The teacher's sources of variability (`sims.demos.Variability`), from the [demos] keys
+  of the same names where the config has them."""
+  return sims_demos.Variability.from_keys(
+      {k: getattr(c, k) for k in sims_demos.Variability._fields if hasattr(c, k)})
+
+
+def _f64(a) -> np.ndarray:
+  return np.asarray(a, np.float64)
 
 
 def load_demos(config: Config, key, env) -> Demos:

@@ -71,6 +71,12 @@ def entry_key(config, key) -> str:
   return h.hexdigest()[:32]
 
 
+def has(config, key) -> bool:
+  """Whether the cache holds this config's (and key's) demonstrations."""
+  folder = cache_dir()
+  return folder is not None and (folder / f"{entry_key(config, key)}.pkl").is_file()
+
+
 def cached(config, key, compute):
   """`compute()`'s Demos for this config and key, from the cache when there (module
   docstring); computed and stored otherwise."""

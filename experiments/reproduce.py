@@ -16,13 +16,14 @@ Stages (each timed, then logged after it ran), the shared ones from `experiments
 """
 
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import numpy as np
 
 import sims
 import tpgmm_jax as tg
-from experiments import data as data_lib
+from experiments import ahead as ahead_lib, data as data_lib
 from experiments import frames as frames_lib
 from experiments import paper_checks, phase, pipeline, saved, simulate
 from experiments import world as world_lib
@@ -144,13 +145,28 @@ def rollout_statistics(metrics: sims.Metrics) -> dict:
   return out
 
 
-def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
-  """Runs the experiment; returns the metrics (see the module docstring)."""
+class _Simulated(NamedTuple):
+  """What the stages from learning to the simulation give (`_simulate`)."""
+
+  demos: data_lib.Demos
+  heldout: object
+  env: object
+  X: object
+  model: tg.TPGMM
+  info: object
+  bic: object
+  frames: object
+  times: np.ndarray
+  rep: tg.Reproduction
+  sim: simulate.SimResult | None
+
+
+def _simulate(ctx: pipeline.Context, all_demos, progress, *,
+              compile_only: bool = False) -> _Simulated:
+  """Learning, the controllers and the simulation (stages 2-4) from the demonstrations;
+  `compile_only`: the rollouts compiled, not run (`sim` None; `experiments.ahead`)."""
   config = ctx.config
-  ro = config.rollout
-  with progress.stage("demonstrations"):
-    all_demos = pipeline.demonstrations(ctx)
-  save_demos(all_demos, out_dir)
+  ro, c = config.rollout, config.control
   demos, heldout = frames_lib.split(config, all_demos)
   env = pipeline.adapt_env(config, ctx.env, demos)
   with progress.stage("model (loaded)" if config.model.path else "learning (EM)"):
@@ -160,20 +176,33 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   origins, rotations = pipeline.frame_poses(fr.A, fr.b, env.dim)
   times = pipeline.control_times(demos, ro.control_dt)
   ev = pipeline.Evaluator.from_config(config, times, env)
+  cost = pipeline.cost_matrix(c.r, c.ratio, c.shape)
   with progress.stage("controllers (GMR, CARE)"):
-    c = config.control
-    rep = jax.block_until_ready(pipeline.controllers(
-        config, ev, model, cost=pipeline.cost_matrix(c.r, c.ratio, c.shape),
-        frames=(fr.A, fr.b)))
+    rep = jax.block_until_ready(pipeline.controllers(config, ev, model, cost=cost,
+                                                     frames=(fr.A, fr.b)))
+  sim_gains, online = phase.run_controllers(config, env, model, X, demos, rep, (fr.A, fr.b),
+                                            cost, times)
+  with progress.stage("simulation (compile and run)"):
+    sim = simulate.run(config, env, origins, rotations, times, sim_gains, ctx.keys["rollouts"],
+                       online, compile_only=compile_only)
+  return _Simulated(demos, heldout, env, X, model, info, bic, fr, times, rep, sim)
+
+
+def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
+  """Runs the experiment; returns the metrics (see the module docstring)."""
+  config = ctx.config
+  ro = config.rollout
+  ahead = ahead_lib.start(ctx, lambda demos, quiet: _simulate(ctx, demos, quiet,
+                                                               compile_only=True))
+  with progress.stage("demonstrations"):
+    all_demos = pipeline.demonstrations(ctx)
+  ahead.wait(progress)
+  save_demos(all_demos, out_dir)
+  s = _simulate(ctx, all_demos, progress)
+  demos, heldout, env, X, model, info, bic, fr, times, rep, sim = s
   gains = rep.gains
   nominal_gains = jax.tree.map(lambda a: np.asarray(a)[0], gains)
   saved.save(Path(out_dir) / saved.FILENAME, demos, model, info, bic, times, nominal_gains)
-  sim_gains, online = phase.run_controllers(config, env, model, X, demos, rep,
-                                            (fr.A, fr.b), pipeline.cost_matrix(c.r, c.ratio,
-                                                                               c.shape), times)
-  with progress.stage("simulation (compile and run)"):
-    sim = simulate.run(config, env, origins, rotations, times, sim_gains, ctx.keys["rollouts"],
-                       online)
 
   good = good_gains(gains)
   n_good = int(good.sum())

@@ -103,13 +103,16 @@ def humans(config: Config, env, key: jax.Array, n_new: int, duration: float, hei
   return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), sampled, stacked), axes
 
 
-def run(config: Config, env, origins, rotations, times, gains, key, online=None) -> SimResult:
+def run(config: Config, env, origins, rotations, times, gains, key, online=None, *,
+        compile_only: bool = False) -> SimResult | None:
   """Rollouts on `env` for frames (1 + B, P, d) / (1 + B, P, d, d) (index 0: nominal; frames
   0 and 1 the start and target) and gains with the same leading axis; see the module
   docstring. The partners carry at `rollout.partner_tempo`, pause and see the target move
   (`experiments.phase.partners`); the rollouts last until the slowest lets go (the metrics
   cover the whole rollout, the views the demonstrations' T steps). `online`: the
-  phase-driven controllers (`sims.phase.Online`, 1 + B leading) of `control.phase = hsmm`."""
+  phase-driven controllers (`sims.phase.Online`, 1 + B leading) of `control.phase = hsmm`.
+  `compile_only`: compile the rollouts' program for these inputs and return None
+  (`experiments.ahead`)."""
   n_new = len(origins) - 1
   duration = float(times[-1])
   heights = sims.human.reference_height(np.asarray(gains.reference), origins[:, 0],
@@ -134,13 +137,16 @@ def run(config: Config, env, origins, rotations, times, gains, key, online=None)
   try:  # the frames were checked (pipeline.check_reach); this is any other input problem
     if online is None:
       res = sims.rollout_batch(env, g, task, human, keys, compiler_options=options,
-                               finite_gains=False)
+                               finite_gains=False, compile_only=compile_only)
     else:
       on = dataclasses.replace(online, model=jax.tree.map(lambda a: a[lane], online.model),
                                t0=online.t0[lane])
-      res = sims_phase.rollout_batch(env, g, task, human, keys, on, compiler_options=options)
+      res = sims_phase.rollout_batch(env, g, task, human, keys, on, compiler_options=options,
+                                     compile_only=compile_only)
   except ValueError as e:
     raise ConfigError(f"rollout: {e}") from None
+  if compile_only:
+    return None
   # the views over the demonstrations' T steps (the metrics: the whole, longer rollout)
   n_t = len(times)
   traj = jax.tree.map(lambda a: np.asarray(a)[:, :n_t], res.traj)

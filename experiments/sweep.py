@@ -40,6 +40,7 @@ import numpy as np
 
 import tpgmm_jax as tg
 from experiments import data as data_lib
+from experiments import ahead as ahead_lib
 from experiments import compiling, evaluation, memo, objective, pipeline, sharding, stats
 from experiments.config import Config
 from experiments.pipeline import Evaluator
@@ -295,12 +296,10 @@ class Setup(NamedTuple):
                                 cost=self.inputs.cost[lo:lo + self.size])
 
 
-def setup(ctx: pipeline.Context, progress, n_devices: int) -> Setup:
-  """Demonstrations, EM for every K, references and partners, the program (module docstring)."""
+def setup(ctx: pipeline.Context, demos, progress, n_devices: int) -> Setup:
+  """EM for every K, references and partners, the program (module docstring)."""
   config, dtype = ctx.config, ctx.dtype
   sw, md = config.sweep, config.model
-  with progress.stage("demonstrations"):
-    demos = pipeline.demonstrations(ctx)
   with progress.stage(f"new frames ({sw.n_rollouts})"):
     grid, times, origins, rotations, keys = prepare(ctx, demos)
     ev = Evaluator.from_config(config, times, ctx.env)
@@ -330,11 +329,23 @@ def setup(ctx: pipeline.Context, progress, n_devices: int) -> Setup:
                setup_s)
 
 
+def _compile(st: Setup):
+  """The program compiled for the set-up's calls (`compile_once`)."""
+  return compile_once(st.program, st.chunk(0))
+
+
 def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   """Runs the sweep; writes `sweep.csv` in `out_dir`; returns the metrics (module docstring)."""
   sw = ctx.config.sweep
   n_devices = pipeline.check_devices(sw.n_devices, "sweep.n_devices")
-  st = setup(ctx, progress, n_devices)
+  # The program compiles on the teacher's planned demonstrations while the teacher
+  # simulates (`experiments.ahead`).
+  ahead = ahead_lib.start(ctx, lambda planned, quiet: _compile(setup(ctx, planned, quiet,
+                                                                     n_devices)))
+  with progress.stage("demonstrations"):
+    demos = pipeline.demonstrations(ctx)
+  ahead.wait(progress)
+  st = setup(ctx, demos, progress, n_devices)
   demos, grid, times, ev, push, size, n_calls = (st.demos, st.grid, st.times, st.ev, st.push,
                                                  st.size, st.n_calls)
   info, bic, setup_s = st.info, st.bic, st.setup_s
@@ -342,7 +353,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   n_pushed = len(grid.r) * len(push.axes) * push.n
   with progress.stage(f"compile ({n_total} rollouts, {n_pushed} pushed; {size} points a call)"):
     t0 = time.perf_counter()
-    compiled = compile_once(st.program, st.chunk(0))
+    compiled = _compile(st)
     compile_s = time.perf_counter() - t0
   t0 = time.perf_counter()
   parts = []

@@ -276,30 +276,21 @@ def _batched(n_samples: int, rec_sub: int, options: tuple):
   return jax.jit(fn, compiler_options=dict(options) or None)
 
 
-def generate_demos(env: Env, key: jax.Array, n_demos: int = 5, *, n_samples: int = 200,
-                   duration: float = 8.0, tasks: tasks_lib.Task | None = None,
-                   variability: Variability | None = None,
-                   teacher_stiffness: float = 400.0, teacher_damping: float = 60.0,
-                   friction: float = 0.2, compiler_options: dict | None = None) -> Demos:
-  """Simulates N kinesthetic demonstrations (see the module docstring). Runs jit(vmap).
+class _Teaching(NamedTuple):
+  """What the teacher's N demonstrations are drawn with (`_teaching`): the frames, the
+  plans, the partners, the sensor-noise keys (N, 2), the physics steps per sample and the
+  resolved `Variability`."""
 
-  Args:
-    env: the Env (its noise_std applies to the recorded force).
-    key: PRNG key. n_demos: N (the paper: 5). n_samples: T. duration: s.
-    tasks: N start/target frames; default `sims.sample_tasks(key, N, env.sm)`.
-    variability: the teacher's sources of variability (`Variability`; default: all
-      defaults). Its draws for one key do not depend on the other sources' values.
-    teacher_stiffness, teacher_damping: K_t (N/m), D_t (N s/m) of the teacher's hand.
-    friction: N m s/rad, joint viscous friction of the gravity-compensated arm.
-    compiler_options: XLA options of the compile (e.g. `sims.FAST_COMPILE` in tests).
+  tasks: tasks_lib.Task
+  teacher: TeacherParams
+  humans: human_lib.HumanParams
+  keys: jax.Array
+  rec_sub: int
+  variability: Variability
 
-  Returns:
-    Demos (N demonstrations, T samples, D = 10); `variability` the resolved one.
 
-  Raises:
-    ValueError: bad sizes or variabilities, a recording period that is not a whole number
-      of physics steps, or frames out of reach.
-  """
+def _teaching(env: Env, key, n_demos, n_samples, duration, tasks, variability) -> _Teaching:
+  """The draws of `generate_demos` (its docstring), checked; no simulation."""
   sm = env.sm
   if n_demos < 1 or n_samples < 2 or not duration > 0:
     raise ValueError(f"n_demos >= 1, n_samples >= 2, duration > 0 expected; got {n_demos}, "
@@ -344,12 +335,67 @@ def generate_demos(env: Env, key: jax.Array, n_demos: int = 5, *, n_samples: int
       k_p, tp.carry_start, tp.carry_end, heights, duration, reach=sm.reach,
       lag=(v.partner_lag[0] / duration, v.partner_lag[1] / duration),
       height_noise=v.partner_height / sm.reach, lateral_noise=v.partner_lateral, dtype=dtype)
+  return _Teaching(tasks, tp, humans, jax.random.split(k_n, n_demos), rec_sub, v)
+
+
+def generate_demos(env: Env, key: jax.Array, n_demos: int = 5, *, n_samples: int = 200,
+                   duration: float = 8.0, tasks: tasks_lib.Task | None = None,
+                   variability: Variability | None = None,
+                   teacher_stiffness: float = 400.0, teacher_damping: float = 60.0,
+                   friction: float = 0.2, compiler_options: dict | None = None) -> Demos:
+  """Simulates N kinesthetic demonstrations (see the module docstring). Runs jit(vmap).
+
+  Args:
+    env: the Env (its noise_std applies to the recorded force).
+    key: PRNG key. n_demos: N (the paper: 5). n_samples: T. duration: s.
+    tasks: N start/target frames; default `sims.sample_tasks(key, N, env.sm)`.
+    variability: the teacher's sources of variability (`Variability`; default: all
+      defaults). Its draws for one key do not depend on the other sources' values.
+    teacher_stiffness, teacher_damping: K_t (N/m), D_t (N s/m) of the teacher's hand.
+    friction: N m s/rad, joint viscous friction of the gravity-compensated arm.
+    compiler_options: XLA options of the compile (e.g. `sims.FAST_COMPILE` in tests).
+
+  Returns:
+    Demos (N demonstrations, T samples, D = 10); `variability` the resolved one.
+
+  Raises:
+    ValueError: bad sizes or variabilities, a recording period that is not a whole number
+      of physics steps, or frames out of reach.
+  """
+  dtype = env.sm.mx.opt.timestep.dtype
+  tasks, tp, humans, keys, rec_sub, v = _teaching(env, key, n_demos, n_samples, duration, tasks,
+                                                  variability)
   options = tuple(sorted((compiler_options or {}).items()))
   f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
   data, plan, ok = _batched(n_samples, rec_sub, options)(
-      env, tasks, tp, humans, jax.random.split(k_n, n_demos), f(teacher_stiffness),
-      f(teacher_damping), f(friction))
+      env, tasks, tp, humans, keys, f(teacher_stiffness), f(teacher_damping), f(friction))
+  a, b = _frames(tasks)
+  return Demos(data, a, b, tasks, humans, plan, tp.height, ok, tp, v)
+
+
+def planned_demos(env: Env, key: jax.Array, n_demos: int = 5, *, n_samples: int = 200,
+                  duration: float = 8.0, tasks: tasks_lib.Task | None = None,
+                  variability: Variability | None = None) -> Demos:
+  """The demonstrations the teacher means to give, without simulating them: the frames,
+  partners and plans `generate_demos` draws for the same arguments, with the plan as the
+  recorded path (`xi = [t, x_plan, xd_plan, 0]`) and every demonstration finite. Same
+  shapes and dtypes as `generate_demos`'s; what a run compiles its later stages with while
+  the teacher simulates (`experiments.ahead`).
+  """
+  tasks, tp, humans, _, rec_sub, v = _teaching(env, key, n_demos, n_samples, duration, tasks,
+                                               variability)
+  dtype = env.sm.mx.opt.timestep.dtype
+  t = jnp.arange(n_samples, dtype=dtype) * (rec_sub * jnp.asarray(env.sm.physics_dt, dtype))
+  plan = jax.vmap(lambda tp_n, task_n: jax.vmap(
+      lambda s: _teacher_plan(tp_n, s, task_n))(t))(tp, tasks)  # (N, T, 3) twice
+  data = jnp.concatenate([jnp.broadcast_to(t[None, :, None], (n_demos, n_samples, 1)),
+                          plan[0], plan[1], jnp.zeros((n_demos, n_samples, 3), dtype)], -1)
+  a, b = _frames(tasks)
+  return Demos(data, a, b, tasks, humans, plan[0], tp.height, jnp.ones(n_demos, bool), tp, v)
+
+
+def _frames(tasks: tasks_lib.Task):
+  """The tasks' frames (N, 2, D, D), (N, 2, D): start and target (`tpgmm_jax.task_frames`)."""
   origins = jnp.stack([tasks.start_pos, tasks.target_pos], axis=1)
   rots = jnp.stack([tasks.start_rot, tasks.target_rot], axis=1)
-  a, b = jax.vmap(make_frames)(origins, rots)
-  return Demos(data, a, b, tasks, humans, plan, heights, ok, tp, v)
+  return jax.vmap(make_frames)(origins, rots)

@@ -53,19 +53,26 @@ def _batched(robot, options: tuple):
 
 
 def rollout_batch(env, gains, tasks, humans, keys, online: Online, *,
-                  compiler_options: dict | None = None) -> loop.RolloutResult:
+                  compiler_options: dict | None = None,
+                  compile_only: bool = False) -> loop.RolloutResult | None:
   """B phase-driven rollouts (`jit(vmap(loop.rollout(..., online=...)))`), after the batch
   checks of `sims.rollout_batch`.
 
   Args:
     gains: ImpedanceGains (B, T, ...): T and the start (`reference[:, 0]`) only.
-    tasks, humans, keys: as `sims.rollout_batch`. online: `Online` with B-leading leaves.
+    tasks, humans, keys, compile_only: as `sims.rollout_batch`. online: `Online` with
+    B-leading leaves.
 
   Returns:
-    RolloutResult (B leading) with its `online` record (`loop.OnlineRecord`, (B, T) leading).
+    RolloutResult (B leading) with its `online` record (`loop.OnlineRecord`, (B, T) leading);
+    None with `compile_only`.
   """
   robot = robots.of(env)
   loop.check_batch(env, gains, tasks, humans, keys, finite_gains=False)
   robot.check_tasks(env, tasks)
   options = tuple(sorted((compiler_options or {}).items()))
-  return _batched(robot, options)(env, gains, tasks, humans, keys, online)
+  fn = _batched(robot, options)
+  if compile_only:
+    fn.lower(env, gains, tasks, humans, keys, online).compile()
+    return None
+  return fn(env, gains, tasks, humans, keys, online)

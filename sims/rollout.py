@@ -37,7 +37,7 @@ def _batched(robot, gains_axis, options: tuple):
 
 
 def rollout_batch(env, gains, tasks, humans, keys, *, compiler_options: dict | None = None,
-                  finite_gains: bool = True) -> RolloutResult:
+                  finite_gains: bool = True, compile_only: bool = False) -> RolloutResult | None:
   """B rollouts at once: `jit(vmap(rollout))`, after checking every input's values.
 
   Args:
@@ -48,9 +48,11 @@ def rollout_batch(env, gains, tasks, humans, keys, *, compiler_options: dict | N
     compiler_options: XLA options for the compile (e.g. `sims.FAST_COMPILE` for tests).
     finite_gains: require finite gains. False lets a controller whose Riccati solve failed
       (NaN gains, `tg.impedance_gains`) run: its rollout goes unstable and is flagged.
+    compile_only: compile the program for these inputs' shapes (into jax's caches, where a
+      later call with the same shapes finds it) and return None, without running it.
 
   Returns:
-    RolloutResult with a leading B axis.
+    RolloutResult with a leading B axis (None with `compile_only`).
 
   Raises:
     ValueError: wrong shapes, non-finite values or frames out of reach, before tracing.
@@ -59,4 +61,8 @@ def rollout_batch(env, gains, tasks, humans, keys, *, compiler_options: dict | N
   _, axis = loop.check_batch(env, gains, tasks, humans, keys, finite_gains)
   robot.check_tasks(env, tasks)
   options = tuple(sorted((compiler_options or {}).items()))
-  return _batched(robot, axis, options)(env, gains, tasks, humans, keys)
+  fn = _batched(robot, axis, options)
+  if compile_only:
+    fn.lower(env, gains, tasks, humans, keys).compile()
+    return None
+  return fn(env, gains, tasks, humans, keys)
