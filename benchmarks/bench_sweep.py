@@ -51,8 +51,11 @@ def bench_sweep(sets) -> None:
   _row("grid points x rollouts (+ pushed)", f"{m['n_grid_points']} x "
        f"{m['n_rollouts_per_point']} (+ {m['n_pushed_rollouts']})")
   _row("wall time incl. demonstrations, EM, compile (s)", f"{wall:.1f}")
-  _row("set-up: EM for every K, references, partners (s)", f"{m['setup_s']:.1f}")
-  _row("compile (s)", f"{m['compile_s']:.1f}")
+  _row("to the first rollout call: demonstrations, set-up, compile (s)", f"{m['ready_s']:.1f}")
+  _row("compiled ahead, while the teacher simulated (s)", f"{m['compile_ahead_s']:.1f}")
+  _row("set-up after the demonstrations: EM for every K, references, partners (s)",
+       f"{m['setup_s']:.1f}")
+  _row("compile after the set-up (s)", f"{m['compile_s']:.1f}")
   _row("run (s)", f"{m['sweep_s']:.2f}")
   _row("rollouts/s", f"{m['rollouts_per_s']:.0f}")
   _row("rollouts not finite / ranked points", f"{m['rollouts_not_finite']} / "

@@ -338,6 +338,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   """Runs the sweep; writes `sweep.csv` in `out_dir`; returns the metrics (module docstring)."""
   sw = ctx.config.sweep
   n_devices = pipeline.check_devices(sw.n_devices, "sweep.n_devices")
+  t_start = time.perf_counter()
   # The program compiles on the teacher's planned demonstrations while the teacher
   # simulates (`experiments.ahead`).
   ahead = ahead_lib.start(ctx, lambda planned, quiet: _compile(setup(ctx, planned, quiet,
@@ -356,6 +357,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
     compiled = _compile(st)
     compile_s = time.perf_counter() - t0
   t0 = time.perf_counter()
+  ready_s = t0 - t_start
   parts = []
   for lo, _ in progress.chunks(f"sweep on {n_devices} device(s) (grid points)",
                                 n_calls * size, size):
@@ -375,7 +377,8 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
       "n_rollouts_total": n_total, "n_pushed_rollouts": n_pushed, "n_devices": n_devices,
       "rollouts_not_finite": int(np.sum(~cols["finite"])),
       "riccati_failed_rollouts": int(np.sum(~cols["riccati_ok"])),
-      "setup_s": setup_s, "compile_s": compile_s, "sweep_s": run_s,
+      "setup_s": setup_s, "compile_s": compile_s, "sweep_s": run_s, "ready_s": ready_s,
+      "compile_ahead_s": ahead.seconds,
       "rollouts_per_s": (n_total + n_pushed) / run_s,
       "objective": {"definition": objective.describe(ev.scoring), **ev.scoring._asdict()},
       "confidence": sw.confidence, "ci_method": stats.METHOD,
