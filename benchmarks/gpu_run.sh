@@ -59,6 +59,8 @@ for stage in "$@"; do
              cmd="env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL python3 benchmarks/bench_em.py --batch 1000 --methods moments32,moments,direct --repeats 4 --no-numpy" ;;
     care_opt_cb) limit="${STAGE_TIMEOUT:-200}"  # the fastest path variants with CUDA-graph while loops
              cmd="env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL python3 benchmarks/bench_care.py --batch 0 --path-batch 32768 --max-newton 6:d16:e,4:d16:e --per-step-max 0 --repeats 3" ;;
+    em_frames) limit="${STAGE_TIMEOUT:-150}"  # 1,000 fits: direct, moments32, frame 1's features
+             cmd="python3 benchmarks/bench_em.py --batch 1000 --methods direct,moments32,frames32 --repeats 4" ;;
     em_fast) limit="${STAGE_TIMEOUT:-150}"
              cmd="python3 benchmarks/bench_em.py --batch 1000 --methods direct,moments,moments32 --repeats 4" ;;
     lqr)     limit="${STAGE_TIMEOUT:-200}"
