@@ -5,14 +5,14 @@ Builds the `sweep` config's inputs once (`experiments.sweep.setup`: demonstratio
 every K, references, partners), lowers the rollout program once for one call of its
 points, then compiles the same lowered module under each variant of `--variants` (XLA
 debug options passed as `compiler_options`) and runs one call of each compiled program:
-the compile time beside the default's, and the run time of one call beside the default's,
-with the figures of one call (tracking, person's RMS force) to show the variants compute
-the same rollouts. Variants run in the order given; put the default after the variants
-that skip autotuning (XLA's autotuning results are cached in the process, so a variant
-compiled after the default would reuse them).
+the compile time and the run time of one call beside the first variant's (the baseline),
+with the figures of one call (tracking, person's effort) to show the variants compute the
+same rollouts. Variants run in the order given; put "default" after the variants that skip
+autotuning (XLA's autotuning results are cached in the process, so a variant compiled after
+it would reuse them), and a variant twice to see the order's effect.
 
 Usage:
-  python benchmarks/bench_compile.py [--variants autotune0,fast,default] [--set k=v ...]
+  python benchmarks/bench_compile.py [--variants autotune0,par,default] [--set k=v ...]
 """
 
 import argparse
@@ -35,6 +35,12 @@ VARIANTS = {
     "notriton": {"xla_gpu_autotune_level": 0, "xla_gpu_enable_triton_gemm": False},
     "fast": {"xla_gpu_autotune_level": 0, "xla_backend_optimization_level": 0,
              "xla_llvm_disable_expensive_passes": True},
+    "par": {"xla_gpu_autotune_level": 0, "xla_gpu_enable_llvm_module_compilation_parallelism": True,
+            "xla_gpu_force_compilation_parallelism": 16},
+    "par_nocb": {"xla_gpu_autotune_level": 0,
+                 "xla_gpu_enable_llvm_module_compilation_parallelism": True,
+                 "xla_gpu_force_compilation_parallelism": 16,
+                 "xla_gpu_enable_command_buffer": ""},
     "cpu_fast": {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True},
 }
 
@@ -59,7 +65,8 @@ def main() -> None:
   say(f"trace + lower of the rollout program ({st.size} points a call, "
       f"{st.n_calls} calls): {time.perf_counter() - t0:.1f} s")
   base = {}
-  print("| variant | options | compile (s) | vs default | one call (s) | vs default | "
+  first = args.variants.split(",")[0]
+  print("| variant | options | compile (s) | vs first | one call (s) | vs first | "
         "tracking (mm) | person effort (N^2 s) |\n|---|---|---|---|---|---|---|---|", flush=True)
   rows = []
   for name in args.variants.split(","):
@@ -79,13 +86,13 @@ def main() -> None:
     track = 1e3 * float(np.mean(np.asarray(out["tracking_error"])[ok]))
     force = float(np.mean(np.asarray(out["human_effort"])[ok]))
     rows.append((name, opts, compile_s, run_s, track, force))
-    if name == "default":
+    if name == first and not base:
       base = {"compile": compile_s, "run": run_s}
     ratio = lambda a, k: f"{a / base[k]:.2f}" if base else "-"  # noqa: E731
     print(f"| {name} | {opts} | {compile_s:.1f} | {ratio(compile_s, 'compile')} | "
           f"{run_s:.2f} | {ratio(run_s, 'run')} | {track:.4f} | {force:.4f} |", flush=True)
   if base:
-    say("ratios against the default (the default row came later in the run):")
+    say(f"ratios against the first variant ({first}):")
     for name, opts, compile_s, run_s, _, _ in rows:
       say(f"  {name}: compile {compile_s / base['compile']:.2f}x, one call "
           f"{run_s / base['run']:.2f}x")

@@ -69,7 +69,7 @@ for stage in "$@"; do
     sweep)   limit="${STAGE_TIMEOUT:-500}"  # the shipped sweep, figures per point
              cmd="python3 benchmarks/bench_sweep.py --stage sweep ${SWEEP_ARGS:-}" ;;
     compile_opts) limit="${STAGE_TIMEOUT:-330}"  # the sweep program's compile under XLA's options
-             cmd="python3 benchmarks/bench_compile.py --variants ${COMPILE_VARIANTS:-autotune0,fast,default} ${SWEEP_ARGS:-}" ;;
+             cmd="python3 benchmarks/bench_compile.py --variants ${COMPILE_VARIANTS:-autotune0,par,par_nocb,autotune0} ${SWEEP_ARGS:-}" ;;
     scaling) cmd="python3 benchmarks/bench_scaling.py" ;;
     tune)    cmd="python3 benchmarks/bench_tune.py --steps 3 ${TUNE_ARGS:-}" ;;
     tune_cb) cmd="env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL python3 benchmarks/bench_tune.py --steps 3 ${TUNE_ARGS:-}" ;;
