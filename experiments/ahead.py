@@ -12,15 +12,32 @@ arrays of the same shapes, find their programs compiled. The values the thread c
 are thrown away: the run's results are those of the real stages alone.
 
 Not started where there is nothing to overlap: demonstrations from a file or a saved model,
-or from the demonstrations cache (`experiments.demo_cache`). If the teacher drops an
+or from the demonstrations cache (`experiments.demo_cache`); nor, with `compile_ahead =
+"auto"`, on a CPU of fewer than `MIN_CORES` cores: the two threads' tracing holds Python's
+one interpreter lock, and on the 2-core VM the teacher then ran up to 2x slower, so that the
+cold quickstart took as long or longer (benchmarks/RESULTS.md). If the teacher drops an
 unstable demonstration (other shapes) or the thread fails, the real stages compile as they
 would have without it; a failure is said on the progress log, never raised.
 """
 
+import os
 import threading
 import time
 
+import jax
+
 from experiments import data as data_lib, demo_cache, progress as progress_lib
+
+
+MIN_CORES = 4  # `compile_ahead = "auto"` on a CPU: at least this many cores
+
+
+def enabled(config) -> bool:
+  """Whether `experiment.compile_ahead` asks for the background compile on this machine."""
+  mode = config.experiment.compile_ahead
+  if mode != "auto":
+    return mode == "on"
+  return jax.default_backend() != "cpu" or (os.cpu_count() or 1) >= MIN_CORES
 
 
 class Ahead:
@@ -62,7 +79,7 @@ def start(ctx, stages) -> Ahead:
   """Runs `stages(demos, progress)` (compile-only, silent) on the planned demonstrations of
   `ctx`'s config in a background thread, when the teacher will simulate (module docstring)."""
   config = ctx.config
-  if (not config.experiment.compile_ahead or config.demos.source != "sim" or config.model.path
+  if (config.demos.source != "sim" or config.model.path or not enabled(config)
       or demo_cache.has(config, ctx.keys["demos"])):
     return Ahead()
   return Ahead(stages, lambda: data_lib.planned(config, ctx.keys["demos"], ctx.env))

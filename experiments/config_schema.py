@@ -29,9 +29,11 @@ class ExperimentConfig:
                    choices=("float32", "float64"))
   fast_compile: bool = opt(False, "compile with XLA's cheap optimization level: faster "
                            "compile, slower run (tiny runs, where compiling dominates)")
-  compile_ahead: bool = opt(True, "compile the later stages (EM, controllers, rollouts) in a "
-                            "background thread while the simulated teacher demonstrates "
-                            "(experiments/ahead.py); the results do not change")
+  compile_ahead: str = opt("auto", "compile the later stages (EM, controllers, rollouts) in "
+                           "a background thread while the simulated teacher demonstrates "
+                           "(experiments/ahead.py; the results do not change): auto (on with "
+                           "an accelerator or >= 4 CPU cores) | on | off",
+                           choices=("auto", "on", "off"))
 
 
 @dataclasses.dataclass(frozen=True)

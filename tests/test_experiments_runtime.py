@@ -265,3 +265,30 @@ def test_setup_asks_for_full_float32_matrix_products(monkeypatch):
     assert jax.config.jax_default_matmul_precision == "tensorfloat32"
   finally:
     jax.config.update("jax_default_matmul_precision", saved)
+
+
+def test_compile_ahead_runs_where_asked_and_never_raises(monkeypatch):
+  """`experiment.compile_ahead`: auto is on with >= 4 CPU cores (or an accelerator), off
+  below; a failure in the background thread is said on the progress log, never raised."""
+  import io
+
+  from experiments import ahead, progress
+  config, _ = config_lib.load("quickstart")
+  assert config.experiment.compile_ahead == "auto"
+  for cores, want in ((2, False), (4, True), (16, True)):
+    monkeypatch.setattr(ahead.os, "cpu_count", lambda c=cores: c)
+    assert ahead.enabled(config) is want
+  for mode, want in (("on", True), ("off", False)):
+    c, _ = config_lib.load("quickstart", (f"experiment.compile_ahead={mode}",))
+    assert ahead.enabled(c) is want
+  with pytest.raises(config_lib.ConfigError, match="compile_ahead"):
+    config_lib.load("quickstart", ("experiment.compile_ahead=yes",))
+
+  def stages(demos, quiet):
+    raise RuntimeError(f"no {demos}")
+  stream = io.StringIO()
+  a = ahead.Ahead(stages, lambda: "planned demos")
+  a.wait(progress.Progress(stream=stream))
+  assert isinstance(a.error, RuntimeError)
+  assert "compile ahead failed (RuntimeError: no planned demos)" in stream.getvalue()
+  ahead.Ahead().wait(progress.Progress(stream=stream))  # not started: nothing to wait for

@@ -37,6 +37,28 @@ def test_shapes_frames_and_time(demos):
   np.testing.assert_allclose(demos.b[1], b)
 
 
+def test_planned_demos_are_the_plan_with_the_demos_shapes(demos):
+  """`planned_demos` (what `experiments.ahead` compiles on): the same frames, partners,
+  times, shapes and dtypes as the simulated demonstrations; the path and velocity are the
+  teacher's plan (the simulated run's `plan` at the samples), the force 0."""
+  env = sims.make_env("arm3", dtype=jnp.float64)
+  planned = sims.demos.planned_demos(env, jax.random.PRNGKey(0), N, n_samples=T,
+                                     duration=DURATION)
+  for name in ("data", "A", "b", "plan", "height", "finite"):
+    got, want = getattr(planned, name), getattr(demos, name)
+    assert got.shape == want.shape and got.dtype == want.dtype, name
+  for name in ("A", "b", "height"):
+    np.testing.assert_array_equal(getattr(planned, name), getattr(demos, name))
+  jax.tree.map(np.testing.assert_array_equal, planned.humans, demos.humans)
+  np.testing.assert_allclose(planned.data[..., 0], demos.data[..., 0], atol=1e-12)
+  np.testing.assert_allclose(planned.data[..., 1:4], demos.plan, atol=1e-12)
+  np.testing.assert_array_equal(planned.data[..., 7:], 0.0)
+  # the velocity is the plan's own: its finite difference agrees inside each phase
+  dt = DURATION / T
+  fd = np.gradient(np.asarray(planned.data[..., 1:4]), dt, axis=1)
+  assert np.median(np.abs(fd - planned.data[..., 4:7])) < 0.05 * np.abs(fd).max()
+
+
 def test_variability_pattern(demos):
   x = np.asarray(demos.data[..., 1:4])
   t = np.asarray(demos.data[0, :, 0])

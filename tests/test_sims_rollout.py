@@ -120,3 +120,23 @@ def test_bad_inputs_raise_before_tracing(env, batch):
     sims.make_env("arm3", control_dt=0.003)
   with pytest.raises(ValueError, match="model_name"):
     sims.make_env("nao")
+
+
+def test_compile_only_fills_the_cache_the_run_then_uses(env, batch):
+  """`rollout_batch(compile_only=True)` (what `experiments.ahead` compiles with) returns
+  None after compiling; the real call with the same shapes then compiles nothing and gives
+  the rollouts of a plain call. Two lanes: a shape no other test compiles."""
+  from jax import monitoring
+  two = jax.tree.map(lambda a: a[:2], batch)
+  compiles = []
+  monitoring.register_event_duration_secs_listener(
+      lambda name, secs, **kw: compiles.append(name) if name.endswith("backend_compile_duration")
+      else None)
+  n0 = len(compiles)
+  assert sims.rollout_batch(env, *two, compiler_options=fx.FAST, compile_only=True) is None
+  assert len(compiles) > n0
+  n1 = len(compiles)
+  res = fx.rollout_batch(env, *two)
+  assert len(compiles) == n1  # neither the rollout program nor anything else compiled again
+  full = fx.rollout_batch(env, *batch)
+  np.testing.assert_allclose(res.traj.x, full.traj.x[:2], rtol=0, atol=1e-12)
