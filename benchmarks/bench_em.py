@@ -7,8 +7,12 @@ components, a fixed count of 100 EM iterations (tol = -inf), timed after compila
   python benchmarks/bench_em.py --batch 1000         # also jit(vmap(fit)) over 1000 datasets
   python benchmarks/bench_em.py --nproc-sweep 2,4,8  # CPU: PJRT_NPROC against the fit's time
 
-Methods: "direct" (`fit`'s default) and "moments" (the float64 sufficient statistics of
-`em.moment_features`; X and the model stay float32). Every row is printed when measured.
+Methods: "direct" (`fit`'s default), "moments" (the float64 sufficient statistics of
+`em.moment_features`; X and the model stay float32), "moments32" (float32 features),
+"frames" and "frames32" (`fit(method="moments_frames", frames=(A, b))`: the features of
+frame 1 only, `em.frame_moment_features`, float64 / float32). Every row is printed when
+measured. The batch perturbs the demonstrations (0.01 normal noise on `data`) and sees
+them from the same frames, so every copy is its frames' image, as "frames" needs.
 
 The device is whatever JAX picks (CPU here, the GPU on a GPU machine).
 """
@@ -62,10 +66,13 @@ def numpy_em(X, weights, means, covs, reg, n_iter):
   return (weights, means, covs), history
 
 
-def fit_method(name):
-  """`fit` keywords of a --methods entry."""
+def fit_method(name, frames):
+  """`fit` keywords of a --methods entry; frames: the (A, b) of X."""
   if name == "moments32":
     return dict(method="moments", moments_dtype=jnp.float32)
+  if name in ("frames", "frames32"):
+    kw = dict(method="moments_frames", frames=frames)
+    return kw if name == "frames" else dict(kw, moments_dtype=jnp.float32)
   return dict(method=name)
 
 
@@ -80,7 +87,8 @@ def main():
                       help="also time jit(vmap(fit)) over B datasets (0: off)")
   parser.add_argument("--methods", default="direct,moments",
                       help="fit methods: direct, moments (float64 features, enables x64), "
-                           "moments32 (float32 features)")
+                           "moments32 (float32 features), frames (frame 1's float64 "
+                           "features, enables x64), frames32 (frame 1's float32 features)")
   parser.add_argument("--no-numpy", action="store_true", help="skip the numpy baseline")
   parser.add_argument("--nproc-sweep", default="",
                       help="CPU: rerun one fit per method in child processes with PJRT_NPROC "
@@ -89,13 +97,14 @@ def main():
   if args.nproc_sweep:
     return nproc_sweep(args)
   methods = args.methods.split(",")
-  if args.dtype == "float64" or "moments" in methods:
+  if args.dtype == "float64" or "moments" in methods or "frames" in methods:
     jax.config.update("jax_enable_x64", True)  # X and the model stay in --dtype
   dtype = np.dtype(args.dtype)
 
   rng = np.random.default_rng(0)
   data, A, b = paper_sized_data(rng)
-  X = tj.to_frames(jnp.asarray(data, dtype), jnp.asarray(A, dtype), jnp.asarray(b, dtype))
+  frames = (jnp.asarray(A, dtype), jnp.asarray(b, dtype))
+  X = tj.to_frames(jnp.asarray(data, dtype), *frames)
   init = tj.init_kmeans(jax.random.key(0), X, args.k, reg=args.reg)
   n, t, p, d = X.shape
   say(device_line(f"dtype {args.dtype}; PJRT_NPROC {os.environ.get('PJRT_NPROC', '-')}"))
@@ -111,7 +120,7 @@ def main():
     say(f"| EM, numpy (one fit, {args.dtype}) | {1e3 * np_s:.1f} ms | 1.00 |")
   for method in methods:
     run = lambda method=method: fit(X, init, reg=args.reg, tol=-jnp.inf,  # noqa: E731
-                                    max_iter=args.iters, **fit_method(method))
+                                    max_iter=args.iters, **fit_method(method, frames))
     t_fit = timed(run, repeats=args.repeats)
     compile_s, jax_s, (model, info) = t_fit.first_s, t_fit.min_s, t_fit.out
     gap = ("-" if np_hist is None else
@@ -121,8 +130,9 @@ def main():
         f"max |loglik - numpy| {gap}; compile {compile_s:.1f} s |")
   if args.batch:
     keys = jax.random.split(jax.random.key(1), args.batch)
-    noise = jax.vmap(lambda k: 0.01 * jax.random.normal(k, X.shape, X.dtype))(keys)
-    Xb = X[None] + noise  # B perturbed copies of the dataset, on the device
+    # B perturbed copies of the demonstrations seen from the same frames, on the device.
+    Xb = jax.jit(jax.vmap(lambda k: tj.to_frames(
+        jnp.asarray(data, dtype) + 0.01 * jax.random.normal(k, data.shape, dtype), *frames)))(keys)
     with Stopwatch() as sw:
       inits = jax.block_until_ready(jax.jit(jax.vmap(
           lambda k, x: tj.init_kmeans(k, x, args.k, reg=args.reg)))(keys, Xb))
@@ -130,7 +140,7 @@ def main():
     ref_ll = None
     for method in methods:
       batched = jax.jit(jax.vmap(lambda x, i, method=method: tj.fit(
-          x, i, reg=args.reg, tol=-jnp.inf, max_iter=args.iters, **fit_method(method))))
+          x, i, reg=args.reg, tol=-jnp.inf, max_iter=args.iters, **fit_method(method, frames))))
       t_b = timed(batched, Xb, inits, repeats=max(1, args.repeats // 2))
       batch_compile_s, batch_s, (_, binfo) = t_b.first_s, t_b.min_s, t_b.out
       ll = np.asarray(binfo.log_likelihood[:, -1], np.float64)

@@ -450,3 +450,156 @@ def test_moments_method_matches_direct_and_the_reference():
   np.testing.assert_allclose(m32.covs, model[2], rtol=1e-3, atol=1e-4)
   with pytest.raises(ValueError, match="method"):
     tj.fit(X, init, method="fast")
+
+
+# ---------------------------------------------------------------- moments_frames
+fit_methods_jit = jax.jit(tj.fit, static_argnames=("max_iter", "method", "moments_dtype"))
+
+
+def _frames_problem(kind, n=3, t=50, p=3, d_space=2, seed=21):
+  """N demonstrations `[t; x; xd; f]` (D = 1 + 3 d) of random smooth paths, their P frames
+  (task_frames: random rotations and origins; "general": times a random invertible matrix,
+  not orthonormal, and a random origin in every coordinate) and X = to_frames(data, A, b)."""
+  rng = np.random.default_rng(seed)
+  time = np.linspace(0.0, 1.0, t)
+  x = np.cumsum(rng.normal(size=(n, t, d_space)), axis=1) * 0.2 + rng.normal(size=(n, 1, d_space))
+  data = np.concatenate([np.broadcast_to(time[None, :, None], (n, t, 1)), x,
+                         np.gradient(x, time, axis=1) * 0.1,
+                         0.3 * rng.normal(size=(n, t, d_space))], -1)
+  q, _ = np.linalg.qr(rng.normal(size=(n * p, d_space, d_space)))
+  A, b = jax.vmap(task_frames)(jnp.asarray(2.0 * rng.normal(size=(n, p, d_space))),
+                               jnp.asarray(q.reshape(n, p, d_space, d_space)))
+  A, b = np.asarray(A), np.asarray(b)
+  if kind == "general":
+    dim = A.shape[-1]
+    A = A @ (np.eye(dim) + 0.3 * rng.normal(size=(n, p, dim, dim)))
+    b = b + rng.normal(size=b.shape)
+  X = tj.to_frames(jnp.asarray(data), jnp.asarray(A), jnp.asarray(b))
+  return X, (jnp.asarray(A), jnp.asarray(b))
+
+
+def _far_init(X, k):
+  """init_time_slices' K components and one more, far from the data (it empties at once)."""
+  init = init_slices_jit(X, n_components=k, reg=1e-3)
+  return TPGMM(jnp.append(init.weights * 0.9, 0.1),
+               jnp.concatenate([init.means, init.means[:1] + 1e3]),
+               jnp.concatenate([init.covs, init.covs[:1]]))
+
+
+@pytest.mark.parametrize("kind", ["rotations", "general"])
+def test_moments_frames_matches_moments_and_direct(kind):
+  """`method="moments_frames"` (frame 1's features, the frames' affine maps) makes the same
+  updates as "moments" and "direct" in float64: log-likelihood histories and models after 8
+  updates (tol = -inf), an emptied component included; float32 features within 1e-4
+  (relative) of the float64 log-likelihood (and, with rotations, within 3x the error of
+  "moments" in float32: frames far from orthonormal cancel more, `fit`'s moments_dtype)."""
+  X, frames = _frames_problem(kind)
+  init = _far_init(X, 3)
+  kw = dict(reg=1e-3, tol=-jnp.inf, max_iter=8)
+  direct, di = fit_methods_jit(X, init, **kw)
+  mom, mi = fit_methods_jit(X, init, method="moments", **kw)
+  got, gi = fit_methods_jit(X, init, method="moments_frames", frames=frames, **kw)
+  assert int(gi.n_iter) == 8 and bool(gi.finite)
+  np.testing.assert_allclose(gi.log_likelihood, mi.log_likelihood, rtol=1e-11)
+  np.testing.assert_allclose(gi.log_likelihood, di.log_likelihood, rtol=1e-10)
+  np.testing.assert_allclose(gi.initial_log_likelihood, mi.initial_log_likelihood, rtol=1e-11)
+  for ref in (mom, direct):
+    for a, b in zip(got, ref):
+      np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)
+  assert float(got.weights[-1]) == 0.0  # emptied: weight zero, parameters kept
+  np.testing.assert_array_equal(got.means[-1], init.means[-1])
+  np.testing.assert_array_equal(got.covs[-1], init.covs[-1])
+  # float32 data, frames and features against the float64 EM: as close as "moments" is.
+  X32, f32 = X.astype(jnp.float32), tuple(a.astype(jnp.float32) for a in frames)
+  m32, i32 = fit_methods_jit(X32, init, method="moments_frames", frames=f32,
+                             moments_dtype=jnp.float32, **kw)
+  r32, ri32 = fit_methods_jit(X32, init, method="moments", moments_dtype=jnp.float32, **kw)
+  assert m32.covs.dtype == jnp.float32 and i32.log_likelihood.dtype == jnp.float32
+  hist = np.asarray(mi.log_likelihood)
+  err32 = np.abs(np.asarray(i32.log_likelihood, np.float64) - hist).max()
+  ref_err32 = np.abs(np.asarray(ri32.log_likelihood, np.float64) - hist).max()
+  assert err32 < 1e-4 * max(1.0, abs(hist[-1])), (err32, ref_err32)
+  if kind == "rotations":  # orthonormal C_j: as accurate as "moments" in float32
+    assert err32 <= 3 * ref_err32 + 1e-5, (err32, ref_err32)
+  np.testing.assert_allclose(m32.means, mom.means, rtol=1e-3, atol=1e-4)
+  np.testing.assert_allclose(m32.covs, mom.covs, rtol=1e-3, atol=1e-4)
+  np.testing.assert_allclose(m32.weights, mom.weights, atol=1e-5)
+
+
+def test_moments_frames_vmaps_over_datasets_and_frames():
+  """jit(vmap(fit)) over two datasets with their own frames equals the separate fits."""
+  problems = [_frames_problem("rotations", seed=s) for s in (21, 22)]
+  Xs = jnp.stack([x for x, _ in problems])
+  As, bs = (jnp.stack([f[i] for _, f in problems]) for i in range(2))
+  init = _far_init(problems[0][0], 3)
+  kw = dict(reg=1e-3, tol=-jnp.inf, max_iter=8, method="moments_frames")
+  models, infos = jax.jit(jax.vmap(lambda x, a, b: tj.fit(x, init, frames=(a, b), **kw)))(
+      Xs, As, bs)
+  for i, (x, f) in enumerate(problems):
+    ref, ref_info = fit_methods_jit(x, init, frames=f, **kw)
+    np.testing.assert_allclose(infos.log_likelihood[i], ref_info.log_likelihood, rtol=1e-12)
+    for a, b in zip(models, ref):
+      np.testing.assert_allclose(a[i], b, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("case, match", [
+    ("missing", "frames: method='moments_frames' needs frames=\\(A, b\\)"),
+    ("stacked", r"X: method='moments_frames' needs the \(N, T, P, D\)"),
+    ("not_pair", "frames: expected a pair"),
+    ("A_shape", r"frames: A: expected shape \(2, 2, 3, 3\)"),
+    ("time_varying", r"frames: b: expected shape \(2, 2, 3\).*time-varying"),
+    ("singular", "frames: A: expected invertible"),
+    ("nan", "frames: b: expected finite"),
+    ("mismatch", "frames: X is not the frames' image"),
+    ("other_method", "frames: only used by method='moments_frames'"),
+])
+def test_moments_frames_bad_frames(case, match):
+  rng = np.random.default_rng(0)
+  data = rng.normal(size=(2, 10, 3))
+  A = np.eye(3) + 0.3 * rng.normal(size=(2, 2, 3, 3))
+  b = rng.normal(size=(2, 2, 3))
+  X = np.asarray(tj.to_frames(data, A, b))
+  _, init = _good()
+  kw = dict(reg=1e-3, tol=1e-6, max_iter=5, method="moments_frames", frames=(A, b))
+  if case == "missing":
+    kw["frames"] = None
+  elif case == "stacked":
+    X = X.reshape(20, 2, 3)
+  elif case == "not_pair":
+    kw["frames"] = (A, b, b)
+  elif case == "A_shape":
+    kw["frames"] = (A[:, :, :2], b)
+  elif case == "time_varying":
+    kw["frames"] = (A, np.broadcast_to(b[:, None], (2, 10, 2, 3)))
+  elif case == "singular":
+    A[1, 0, 2] = A[1, 0, 1]
+    kw["frames"] = (A, b)
+  elif case == "nan":
+    b[0, 1, 1] = np.nan
+  elif case == "mismatch":
+    kw["frames"] = (A[::-1], b[::-1])
+  elif case == "other_method":
+    kw["method"] = "moments"
+  with pytest.raises(ValueError, match=match):
+    tj.fit(X, init, **kw)
+
+
+def test_moments_frames_float32_single_point_component():
+  """A component on one datapoint (k-means can leave one) of data far from the reference in
+  float32: the features' rounding (~eps |y|^2, above reg here) would leave its covariance
+  indefinite and stop EM at once; the M-step's rounding repair keeps every update finite
+  and every covariance positive definite."""
+  X, frames = _frames_problem("rotations")
+  X, frames = 30.0 * X, (frames[0], 30.0 * frames[1])  # |y|^2 ~ 1e3: eps |y|^2 >> reg
+  init = init_slices_jit(X, n_components=3, reg=1e-3)
+  point = X[1, 17]  # (P, D)
+  init = TPGMM(jnp.append(init.weights * 0.9, 0.1), jnp.concatenate([init.means, point[None]]),
+               jnp.concatenate([init.covs, 1e-4 * jnp.broadcast_to(jnp.eye(7), (1, 3, 7, 7))]))
+  X32, f32 = X.astype(jnp.float32), tuple(a.astype(jnp.float32) for a in frames)
+  model, info = fit_methods_jit(X32, init, reg=1e-6, tol=-jnp.inf, max_iter=8,
+                                method="moments_frames", frames=f32, moments_dtype=jnp.float32)
+  assert bool(info.finite) and int(info.n_iter) == 8
+  assert np.all(np.isfinite(np.asarray(info.log_likelihood)))
+  np.testing.assert_allclose(float(model.weights[-1]), 1 / 150, rtol=1e-5)  # still one point
+  eig = np.linalg.eigvalsh(np.asarray(model.covs, np.float64))
+  assert eig.min() > 0.5e-6, eig.min()
