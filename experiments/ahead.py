@@ -64,6 +64,11 @@ class Ahead:
   def active(self) -> bool:
     return self._thread is not None
 
+  def report(self) -> dict:
+    """For the metrics: whether it ran, for how long (s), and its error (None: none)."""
+    error = None if self.error is None else f"{type(self.error).__name__}: {self.error}"
+    return {"ran": self.active, "seconds": self.seconds, "error": error}
+
   def wait(self, progress) -> None:
     """Waits for the background compile (a progress stage of its own, when it ran)."""
     if self._thread is None:

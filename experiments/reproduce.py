@@ -221,6 +221,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
       "gain_limits": gain_limits(good_steps, ro.physics_dt) if n_good else {},
       "stability": stability_report(good_steps, ro.physics_dt, sim.humans) if n_good else {},
       **rollout_statistics(sim.metrics),
+      "compile_ahead": ahead.report(),
   }
   if config.model.path:
     metrics["model_path"] = config.model.path

@@ -378,7 +378,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
       "rollouts_not_finite": int(np.sum(~cols["finite"])),
       "riccati_failed_rollouts": int(np.sum(~cols["riccati_ok"])),
       "setup_s": setup_s, "compile_s": compile_s, "sweep_s": run_s, "ready_s": ready_s,
-      "compile_ahead_s": ahead.seconds,
+      "compile_ahead_s": ahead.seconds, "compile_ahead": ahead.report(),
       "rollouts_per_s": (n_total + n_pushed) / run_s,
       "objective": {"definition": objective.describe(ev.scoring), **ev.scoring._asdict()},
       "confidence": sw.confidence, "ci_method": stats.METHOD,

@@ -50,8 +50,13 @@ def read_entities(path):
 
 @pytest.fixture(scope="module")
 def quickstart_run(tmp_path_factory):
+  """The tiny quickstart, its later programs compiled ahead (`experiments.ahead`) while the
+  teacher simulates: `test_paper_config_from_saved_demos_reproduces_the_run` compares it
+  with a run that cannot compile ahead (demonstrations from a file)."""
   out = tmp_path_factory.mktemp("quickstart")
-  assert main(tiny_args("quickstart", out)) == 0
+  with pytest.MonkeyPatch.context() as mp:
+    mp.setenv("TPGMM_DEMO_CACHE", "off")  # a cached teacher would leave nothing to overlap
+    assert main(tiny_args("quickstart", out, "experiment.compile_ahead=on")) == 0
   return out
 
 
@@ -121,6 +126,8 @@ def test_paper_config_from_saved_demos_reproduces_the_run(quickstart_run, tmp_pa
   assert "FAIL" not in out  # measurements are reported in words, not as failure banners
   paper = json.loads((tmp_path / "metrics.json").read_text())
   assert paper["kind"] == "paper" and not (tmp_path / "recording.rrd").exists()
+  assert first["compile_ahead"]["ran"] and first["compile_ahead"]["error"] is None
+  assert not paper["compile_ahead"]["ran"]
   assert paper["em"] == first["em"] and paper["paper_checks"] == first["paper_checks"]
   assert paper["placement_error"] == first["placement_error"]
   if figures:
