@@ -42,7 +42,7 @@ import tpgmm_jax as tg
 from experiments import data as data_lib
 from experiments import ahead as ahead_lib
 from experiments import compiling, evaluation, memo, objective, pipeline, sharding, stats
-from experiments.config import Config
+from experiments.config import Config, ConfigError
 from experiments.pipeline import Evaluator
 from experiments.sweep_table import (  # noqa: F401  (the table's names, as the sweep's)
     AXES, METRICS, PARETO, SUMMARY, best, failures, markdown, per_rollout_columns, table,
@@ -334,6 +334,26 @@ def _compile(st: Setup):
   return compile_once(st.program, st.chunk(0))
 
 
+def check_memory(compiled, n_lanes: int, chunk_size: int, device=None) -> None:
+  """A ConfigError naming `sweep.chunk_size` when one call of the compiled program needs
+  more memory than the device has (XLA's own out-of-memory error comes only after the
+  compile, mid-run); no check where the device reports no limit (the CPU)."""
+  stats = (device or jax.devices()[0]).memory_stats() or {}
+  limit = stats.get("bytes_limit")
+  mem = compiled.memory_analysis()
+  if not limit or mem is None:
+    return
+  need = max(int(getattr(mem, "peak_memory_in_bytes", 0) or 0),
+             mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes)
+  if need > limit:
+    per_lane = need / n_lanes
+    fits = int(0.9 * limit / per_lane)
+    raise ConfigError(f"sweep.chunk_size = {chunk_size}: one call of {n_lanes} rollouts needs "
+                      f"{need / 2**30:.1f} GiB (about {per_lane / 2**20:.1f} MiB a rollout), "
+                      f"the device has {limit / 2**30:.1f} GiB: use sweep.chunk_size <= "
+                      f"{fits} (per device)")
+
+
 def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
   """Runs the sweep; writes `sweep.csv` in `out_dir`; returns the metrics (module docstring)."""
   sw = ctx.config.sweep
@@ -356,6 +376,8 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
     t0 = time.perf_counter()
     compiled = _compile(st)
     compile_s = time.perf_counter() - t0
+  check_memory(compiled, st.size * (sw.n_rollouts + len(push.axes) * push.n) // n_devices,
+               sw.chunk_size)
   t0 = time.perf_counter()
   ready_s = t0 - t_start
   parts = []

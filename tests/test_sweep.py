@@ -318,3 +318,23 @@ def test_the_tradeoff_is_drawn_and_recorded(tmp_path):
     if "Points2D:positions" in batch.schema.names:
       n_points[chunk.entity_path] = len(batch.column("Points2D:positions").to_pylist()[0])
   assert n_points == {"/tradeoff/precision/points": 4, "/tradeoff/effort/points": 4}
+
+
+def test_check_memory_names_the_chunk_size_before_the_run():
+  """One call needing more than the device holds (the shipped sweep at chunk_size = 16,384:
+  109 GiB on an 80 GB H100) is a ConfigError naming sweep.chunk_size and a size that fits;
+  nothing where it fits or where the device reports no limit (the CPU)."""
+  from types import SimpleNamespace as NS
+
+  from experiments import sweep
+  from experiments.config import ConfigError
+  gib = 2**30
+  mem = lambda need: NS(memory_analysis=lambda: NS(  # noqa: E731
+      peak_memory_in_bytes=need, temp_size_in_bytes=need, argument_size_in_bytes=0,
+      output_size_in_bytes=0))
+  h100 = NS(memory_stats=lambda: {"bytes_limit": 79 * gib})
+  with pytest.raises(ConfigError, match=r"sweep.chunk_size = 16384: one call of 15600 "
+                                        r"rollouts needs 109.0 GiB .* <= 10175"):
+    sweep.check_memory(mem(109 * gib), 15600, 16384, device=h100)
+  sweep.check_memory(mem(50 * gib), 7280, 8192, device=h100)
+  sweep.check_memory(mem(109 * gib), 15600, 16384, device=NS(memory_stats=lambda: None))
