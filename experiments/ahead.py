@@ -44,7 +44,7 @@ class Ahead:
   """The background compile of a run's later stages (`start`); `wait` joins it."""
 
   def __init__(self, stages=None, demos=None):
-    self.error: BaseException | None = None
+    self.error: Exception | None = None
     self.seconds = 0.0
     self._thread = None
     if stages is not None:
@@ -56,7 +56,7 @@ class Ahead:
     t0 = time.perf_counter()
     try:
       stages(demos(), progress_lib.Progress(quiet=True))
-    except BaseException as e:  # noqa: BLE001 -- reported by `wait`, the real stages go on
+    except Exception as e:  # noqa: BLE001 -- reported by `wait`, the real stages go on
       self.error = e
     self.seconds = time.perf_counter() - t0
 
@@ -73,11 +73,11 @@ class Ahead:
     """Waits for the background compile (a progress stage of its own, when it ran)."""
     if self._thread is None:
       return
-    with progress.stage("compile ahead (EM, controllers, rollouts)"):
+    with progress.stage("compile ahead (the later stages)"):
       self._thread.join()
     if self.error is not None:
-      progress.message(f"compile ahead failed ({type(self.error).__name__}: {self.error}); the "
-                    "stages compile as they run")
+      progress.message(f"compile ahead failed ({type(self.error).__name__}: {self.error}); "
+                       "the stages compile as they run")
 
 
 def start(ctx, stages) -> Ahead:
