@@ -24,7 +24,10 @@ trade-off of Section V).
 Programs: the TP-GMMs for every K by EM at once (static K_max, traced active count,
 vmapped), the references for every K and frame set, and the rollouts: one program for the
 G x B (point, rollout) pairs and the pushed pairs, sharded over the devices
-(`experiments.sharding`) and chunked per device (`sweep.chunk_size`).
+(`experiments.sharding`) and chunked per device (`sweep.chunk_size`; a call that would not
+fit the device's memory is refused before it runs, `check_memory`). `setup` builds them and
+their inputs; while the teacher simulates, `experiments.ahead` runs it on the planned
+demonstrations and compiles the rollouts' program (`experiment.compile_ahead`).
 """
 
 import collections
