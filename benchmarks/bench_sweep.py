@@ -52,7 +52,7 @@ def bench_sweep(sets) -> None:
        f"{m['n_rollouts_per_point']} (+ {m['n_pushed_rollouts']})")
   _row("wall time incl. demonstrations, EM, compile (s)", f"{wall:.1f}")
   _row("to the first rollout call: demonstrations, set-up, compile (s)", f"{m['ready_s']:.1f}")
-  _row("compiled ahead, while the teacher simulated (s)", f"{m['compile_ahead_s']:.1f}")
+  _row("compiled ahead, while the teacher simulated (s)", f"{m['compile_ahead']['seconds']:.1f}")
   _row("set-up after the demonstrations: EM for every K, references, partners (s)",
        f"{m['setup_s']:.1f}")
   _row("compile after the set-up (s)", f"{m['compile_s']:.1f}")

@@ -43,19 +43,19 @@ def enabled(config) -> bool:
 class Ahead:
   """The background compile of a run's later stages (`start`); `wait` joins it."""
 
-  def __init__(self, stages=None, demos=None):
+  def __init__(self, stages=None, make_demos=None):
     self.error: Exception | None = None
     self.seconds = 0.0
     self._thread = None
     if stages is not None:
-      self._thread = threading.Thread(target=self._run, args=(stages, demos), daemon=True,
+      self._thread = threading.Thread(target=self._run, args=(stages, make_demos), daemon=True,
                                       name="tpgmm-compile-ahead")
       self._thread.start()
 
-  def _run(self, stages, demos) -> None:
+  def _run(self, stages, make_demos) -> None:
     t0 = time.perf_counter()
     try:
-      stages(demos(), progress_lib.Progress(quiet=True))
+      stages(make_demos(), progress_lib.Progress(quiet=True))
     except Exception as e:  # noqa: BLE001 -- reported by `wait`, the real stages go on
       self.error = e
     self.seconds = time.perf_counter() - t0

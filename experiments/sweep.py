@@ -321,7 +321,7 @@ def setup(ctx: pipeline.Context, demos, progress, n_devices: int) -> Setup:
   setup_s = time.perf_counter() - t_setup
   # The points go through one compiled program in calls of equal size: a progress line
   # with an ETA per call, and Ctrl-C stops between calls.
-  size = points_per_call(len(grid.r), sw.n_rollouts + len(push.axes) * push.n, sw.chunk_size,
+  size = points_per_call(len(grid.r), lanes_per_point(sw.n_rollouts, push), sw.chunk_size,
                          n_devices)
   n_calls = -(-len(grid.r) // size)
   index = np.minimum(np.arange(n_calls * size), len(grid.r) - 1)
@@ -330,6 +330,11 @@ def setup(ctx: pipeline.Context, demos, progress, n_devices: int) -> Setup:
                   humans=humans, keys=keys)
   return Setup(demos, grid, times, ev, push, program, inputs, size, n_calls, info, bic,
                setup_s)
+
+
+def lanes_per_point(n_rollouts: int, push: Push) -> int:
+  """The program's lanes per grid point: its rollouts, then the pushed ones per axis."""
+  return n_rollouts + len(push.axes) * push.n
 
 
 def _compile(st: Setup):
@@ -379,7 +384,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
     t0 = time.perf_counter()
     compiled = _compile(st)
     compile_s = time.perf_counter() - t0
-  check_memory(compiled, st.size * (sw.n_rollouts + len(push.axes) * push.n) // n_devices,
+  check_memory(compiled, size * lanes_per_point(sw.n_rollouts, push) // n_devices,
                sw.chunk_size)
   t0 = time.perf_counter()
   ready_s = t0 - t_start
@@ -403,7 +408,7 @@ def run(ctx: pipeline.Context, out_dir, recorder, progress) -> dict:
       "rollouts_not_finite": int(np.sum(~cols["finite"])),
       "riccati_failed_rollouts": int(np.sum(~cols["riccati_ok"])),
       "setup_s": setup_s, "compile_s": compile_s, "sweep_s": run_s, "ready_s": ready_s,
-      "compile_ahead_s": ahead.seconds, "compile_ahead": ahead.report(),
+      "compile_ahead": ahead.report(),
       "rollouts_per_s": (n_total + n_pushed) / run_s,
       "objective": {"definition": objective.describe(ev.scoring), **ev.scoring._asdict()},
       "confidence": sw.confidence, "ci_method": stats.METHOD,

@@ -590,17 +590,18 @@ def fit(X: jax.Array, init: TPGMM, *, reg=1e-6, tol=1e-6, max_iter: int = 100,
     moments_dtype = jnp.float64 if jax.config.jax_enable_x64 else dtype
   if method == "moments":
     phi, center = moment_features(X, moments_dtype)
-    estep = lambda model: (lambda h, ll: (h, ll.astype(dtype)))(  # noqa: E731
-        *_moments_e_step(model, phi, center))
+    features_estep = lambda model: _moments_e_step(model, phi, center)  # noqa: E731
     mstep = lambda resp, prev: _moments_m_step(phi, center, resp, reg, prev, dtype)  # noqa: E731
   elif method == "moments_frames":
     phi, maps = frame_moment_features(as_float(X4), *frames, dtype=moments_dtype)
-    estep = lambda model: (lambda h, ll: (h, ll.astype(dtype)))(  # noqa: E731
-        *_frames_e_step(model, phi, maps))
+    features_estep = lambda model: _frames_e_step(model, phi, maps)  # noqa: E731
     mstep = lambda resp, prev: _frames_m_step(phi, maps, resp, reg, prev, dtype)  # noqa: E731
   else:
     estep = lambda model: e_step(model, X)  # noqa: E731
     mstep = lambda resp, prev: m_step(X, resp, reg=reg, previous=prev)  # noqa: E731
+  if method != "direct":  # the features' log-likelihood back in X's dtype
+    estep = lambda model: (lambda h, ll: (h, ll.astype(dtype)))(  # noqa: E731
+        *features_estep(model))
   resp0, ll0 = estep(init)
 
   def cond(s: _EMState):
